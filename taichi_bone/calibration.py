@@ -1,0 +1,220 @@
+"""Calibrations of the deregulations (paper §2.7 "Model calibration"; MODEL_SPEC §10.1-§10.3).
+
+* P_PTH^OP such that the total bone area falls by 1 % over the first year, without mechanical
+  feedback (κ = λ = 0).
+* κ (per stimulus kind) such that 6 months at 0.2 loads lose 1.8 % of the total bone area.
+* The λ study: the gain of bone area over 6 months of reloading after 6 months of disuse.
+
+Each calibration is a 1-D monotone root find. The batched method evaluates K candidates in the
+same kernel launches (one ensemble run per round) and narrows the bracket by K each round; the
+sequential method (Brent, one run per evaluation) is kept as the reference the benchmark
+compares against. Targets, windows and tolerances are arguments with the paper's values as
+defaults, and every result records the fitted value and the achieved target.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .errors import BadInput
+from .params import PRESET_NOTES, ModelParams
+from .scenarios import HALF_YEAR, YEAR, Scenario
+from .section import Section
+from .simulation import Simulation
+
+
+@dataclass
+class CalibrationResult:
+    """A fitted value and what it achieves."""
+
+    quantity: str
+    unit: str
+    fitted: float
+    target: float
+    achieved: float
+    target_description: str
+    preset: str
+    preset_note: str
+    stimulus: str
+    window_days: float
+    tolerance: float
+    method: str
+    rounds: int
+    evaluations: int
+    wall_s: float
+    history: list = field(default_factory=list)   # [(value, loss)] every evaluated candidate
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _area_loss(record, t_day: float) -> np.ndarray:
+    """(K,) fraction of the total bone area lost at ``t_day`` (positive = loss)."""
+    return 1.0 - record.area_at(t_day) / record.bone_area_mm2[:, 0]
+
+
+def batched_root(evaluate: Callable[[np.ndarray], np.ndarray], target: float, candidates: np.ndarray,
+                 xtol: float, rtol: float = 0.0, max_rounds: int = 20, per_round: int = 8):
+    """Find x with evaluate(x) = target for a monotone increasing function, K candidates per round.
+
+    Returns ``(x, rounds, history)``. The final value is the linear interpolant inside the last bracket.
+    """
+    xs = np.sort(np.asarray(candidates, float))
+    history: list[tuple[float, float]] = []
+    rounds = 0
+    lo = hi = None
+    while rounds < max_rounds:
+        ys = np.asarray(evaluate(xs), float)
+        rounds += 1
+        history += list(zip(xs.tolist(), ys.tolist()))
+        pts = sorted(set(history))
+        px = np.array([p[0] for p in pts])
+        py = np.array([p[1] for p in pts])
+        above = np.nonzero(py >= target)[0]
+        below = np.nonzero(py < target)[0]
+        if above.size == 0 or below.size == 0:
+            raise BadInput(f"the calibration target {target:g} is not bracketed by the candidates "
+                           f"[{px.min():.6g}, {px.max():.6g}] (achieved {py.min():.4g} to {py.max():.4g}); "
+                           "widen the search range")
+        hi_i = above[np.argmin(px[above])]
+        lo_i = below[np.argmax(px[below])]
+        lo, hi = (px[lo_i], py[lo_i]), (px[hi_i], py[hi_i])
+        if hi[0] - lo[0] <= max(xtol, rtol * abs(hi[0])):
+            break
+        xs = np.linspace(lo[0], hi[0], per_round + 2)[1:-1]
+    x = lo[0] + (target - lo[1]) * (hi[0] - lo[0]) / (hi[1] - lo[1])
+    return float(x), rounds, history
+
+
+def _sequential_root(evaluate1: Callable[[float], float], target: float, lo: float, hi: float, xtol: float,
+                     rtol: float = 0.0):
+    from scipy.optimize import brentq
+    history = []
+
+    def f(x):
+        y = evaluate1(x)
+        history.append((x, y))
+        return y - target
+
+    x = brentq(f, lo, hi, xtol=max(xtol, 1e-12), rtol=max(rtol, 1e-15))
+    return float(x), len(history), history
+
+
+def _run_losses(section: Section, members: list[ModelParams], scenario: Scenario, t_day: float,
+                fbm_cap: float | None) -> np.ndarray:
+    sim = Simulation(section, members, scenario, fbm_cap=fbm_cap)
+    rec = sim.run(extra_times=[t_day])
+    return _area_loss(rec, t_day)
+
+
+def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.01, window_days: float = YEAR,
+                  xtol_pM: float = 2e-5, method: str = "batched", per_round: int = 8,
+                  search_excess_pM: Sequence[float] = (1e-3, 300.0), fbm_cap: float | None = None
+                  ) -> CalibrationResult:
+    """Fit P_PTH^OP so that the total bone area falls by ``target_loss`` over ``window_days``,
+    without mechanical feedback (MODEL_SPEC §10.1).
+
+    Args:
+        section: the geometry (the calibration is geometry-dependent).
+        params: the preset; its stimulus is switched off (κ = λ = 0) for the fit.
+        target_loss: fraction of the total area lost over the window (paper: 1 %/yr, first year).
+        window_days: the window (365 d).
+        xtol_pM: bracket width at which to stop (pM).
+        method: ``"batched"`` (K candidates per ensemble run) or ``"sequential"`` (Brent, one run each).
+        search_excess_pM: log-spaced range of P_PTH^OP - P_PTH searched in the first round.
+    """
+    _check_target(target_loss, window_days)
+    base = params.with_values(stimulus={"kind": "none"})
+    normal = base.hormones.PTH_normal_pM
+    scenario = Scenario("osteoporosis-calibration", window_days, PTH_pM=((0.0, "osteoporosis"),),
+                        output_every_days=window_days)
+
+    def evaluate(values):
+        members = [base.with_values(hormones={"PTH_osteoporosis_pM": float(v)}) for v in np.atleast_1d(values)]
+        return _run_losses(section, members, scenario, window_days, fbm_cap)
+
+    return _fit("PTH_osteoporosis_pM", "pM", evaluate, target_loss, normal, search_excess_pM, xtol_pM, method,
+                per_round, base, "none", window_days,
+                f"total bone area loss of {100 * target_loss:g} % over the first {window_days:g} d, no mechanics")
+
+
+def calibrate_kappa(section: Section, params: ModelParams, kind: str = "micro", target_loss: float = 0.018,
+                    window_days: float = HALF_YEAR, load_factor: float = 0.2, rtol: float = 1e-4,
+                    method: str = "batched", per_round: int = 8, search_pM_per_day: Sequence[float] = (0.1, 1e7),
+                    fbm_cap: float | None = None) -> CalibrationResult:
+    """Fit κ of the ``kind`` stimulus so that ``window_days`` at ``load_factor`` loads lose ``target_loss``
+    of the total bone area (MODEL_SPEC §10.1: 1.8 % in 6 months at 0.2 loads)."""
+    if kind not in ("micro", "tissue"):
+        raise BadInput(f"kappa is calibrated for the 'micro' or 'tissue' stimulus, not {kind!r}")
+    _check_target(target_loss, window_days)
+    key = f"kappa_{kind}_pM_per_day"
+    base = params.with_values(stimulus={"kind": kind})
+    scenario = Scenario("disuse-calibration", window_days, load_factor=((0.0, load_factor),),
+                        output_every_days=window_days)
+
+    def evaluate(values):
+        members = [base.with_values(stimulus={key: float(v)}) for v in np.atleast_1d(values)]
+        return _run_losses(section, members, scenario, window_days, fbm_cap)
+
+    return _fit(key, "pM/day", evaluate, target_loss, 0.0, tuple(search_pM_per_day), 0.0, method, per_round,
+                base, kind, window_days,
+                f"total bone area loss of {100 * target_loss:g} % after {window_days:g} d at {load_factor:g} x loads",
+                relative_tol=rtol)
+
+
+def _check_target(target_loss, window_days):
+    if not (0 < target_loss < 1):
+        raise BadInput(f"target loss must be a fraction in (0, 1), got {target_loss!r} (1 %/yr is 0.01)")
+    if not window_days > 0:
+        raise BadInput(f"calibration window must be a positive number of days, got {window_days!r}")
+
+
+def _fit(name, unit, evaluate, target, offset, search, xtol, method, per_round, base, stimulus_kind, window,
+         description, relative_tol=0.0) -> CalibrationResult:
+    t0 = time.perf_counter()
+    lo, hi = search
+    if method == "batched":
+        # First round log-spaced over the whole search range, later rounds uniform inside the bracket.
+        cands = offset + np.geomspace(lo, hi, max(per_round, 12))
+        x, rounds, hist = batched_root(evaluate, target, cands, xtol=xtol, rtol=relative_tol, per_round=per_round)
+        evaluations = len(hist)
+    elif method == "sequential":
+        x, evaluations, hist = _sequential_root(lambda v: float(evaluate([v])[0]), target, offset + lo, offset + hi,
+                                                xtol, relative_tol)
+        rounds = evaluations
+    else:
+        raise BadInput(f"unknown calibration method {method!r}; use 'batched' or 'sequential'")
+    achieved = float(evaluate([x])[0])
+    return CalibrationResult(quantity=name, unit=unit, fitted=float(x), target=target, achieved=achieved,
+                             target_description=description, preset=base.preset,
+                             preset_note=PRESET_NOTES.get(base.preset, ""), stimulus=stimulus_kind,
+                             window_days=window, tolerance=float(max(xtol, relative_tol * abs(x))), method=method,
+                             rounds=rounds, evaluations=evaluations + 1, wall_s=time.perf_counter() - t0,
+                             history=[list(h) for h in hist])
+
+
+def lambda_study(section: Section, params: ModelParams, lambdas: Sequence[float] = (0.0, 0.5, 1.0, 2.0, 5.0),
+                 kind: str = "micro", disuse_days: float = HALF_YEAR, reload_days: float = HALF_YEAR,
+                 load_factor: float = 0.2, fbm_cap: float | None = None) -> dict:
+    """Gain of total bone area over ``reload_days`` of reloading after ``disuse_days`` at reduced loads,
+    for each λ, all in one ensemble (paper §2.7 "Calibration of mechanobiological feedback")."""
+    from .scenarios import disuse
+    base = params.with_values(stimulus={"kind": kind})
+    members = [base.with_values(stimulus={"lambda_": float(lam)}) for lam in lambdas]
+    scen = disuse(disuse_days, reload_days, load_factor)
+    t0 = time.perf_counter()
+    sim = Simulation(section, members, scen, labels=[f"lambda={lam:g}" for lam in lambdas], fbm_cap=fbm_cap)
+    rec = sim.run(extra_times=[disuse_days])
+    a0 = rec.bone_area_mm2[:, 0]
+    a_dis = rec.area_at(disuse_days)
+    a_end = rec.area_at(disuse_days + reload_days)
+    return {"lambda": list(map(float, lambdas)), "stimulus": kind, "preset": params.preset,
+            "preset_note": PRESET_NOTES.get(params.preset, ""),
+            "kappa_pM_per_day": base.stimulus.kappa_pM_per_day,
+            "loss_at_end_of_disuse": (1 - a_dis / a0).tolist(),
+            "gain_after_reloading": ((a_end - a_dis) / a0).tolist(),
+            "times_day": rec.times_day.tolist(), "relative_area": (rec.bone_area_mm2 / a0[:, None]).tolist(),
+            "wall_s": time.perf_counter() - t0}

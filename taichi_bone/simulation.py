@@ -1,0 +1,272 @@
+"""The coupled remodelling simulation: the staggered loop of paper §2.6 and Appendix B
+(MODEL_SPEC §10-§11).
+
+At t = 0 the mechanics (homogenised stiffness, normal-force centre, beam solution, strain energy
+densities) is computed with the initial fbm and **habitual loads**: that is the reference
+``Psi(r, 0)`` of eq. (mech-stimulus), kept for the whole run. The mechanics is then recomputed
+every ``dt_mech`` and at every change of load or hormone, and the stimulus ``mu`` it gives is frozen
+in between. Between two events one integrator launch advances every RVE of every ensemble member
+through all its substeps (:mod:`taichi_bone.integrators`).
+
+An *ensemble* runs K parameter sets (PTH, κ, λ, dt_mech, preset values, stimulus kind) on the same
+section in the same kernel launches: the state is a flat list of K·n RVEs with a member index.
+
+A run is a pure function of (parameters, scenario, section) to results: nothing here reads global
+state beyond the Taichi runtime.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from . import beam as beam_mod
+from . import cells, stimulus
+from .errors import BadInput
+from .integrators import CellIntegrator
+from .params import PRESET_NOTES, ModelParams
+from .scenarios import Scenario
+from .section import Section
+
+STATE_NAMES = ("OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "fbm")
+FIELD_NAMES = ("fbm", "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "mu", "chi_per_day", "psi_micro_GPa",
+               "psi_tissue_GPa", "eps_xx")
+SERIES_NAMES = ("bone_area_mm2", "load_factor", "PTH_pM", "y_nc_mm", "z_nc_mm", "eps1", "kappa2_per_m",
+                "kappa3_per_m")
+
+
+@dataclass
+class Snapshot:
+    """Node fields (K, n) and series (K,) at one time."""
+
+    time_day: float
+    fields: dict
+    series: dict
+    mechanics_update: bool
+
+
+@dataclass
+class RunRecord:
+    """What a run returns in memory (results files are written by the caller's ``on_snapshot``)."""
+
+    times_day: np.ndarray                 # (T,)
+    bone_area_mm2: np.ndarray             # (K, T)
+    labels: list
+    snapshots: list = field(default_factory=list)   # kept only with keep_fields=True
+    wall_s: float = 0.0
+    compile_s: float = 0.0
+    n_rve: int = 0
+    n_substeps: int = 0
+    n_unstable_start: np.ndarray | None = None      # (K,) RVEs starting above the paper-preset instability band
+
+    def relative_area_change(self) -> np.ndarray:
+        """(K, T) ``A(t)/A(0) - 1``."""
+        return self.bone_area_mm2 / self.bone_area_mm2[:, :1] - 1.0
+
+    def area_at(self, t_day: float) -> np.ndarray:
+        i = int(np.argmin(np.abs(self.times_day - t_day)))
+        if abs(self.times_day[i] - t_day) > 1e-6:
+            raise KeyError(f"no snapshot at t = {t_day} d (have {self.times_day.tolist()})")
+        return self.bone_area_mm2[:, i]
+
+
+#: MODEL_SPEC §11: with s_f = 100 the steady state is linearly unstable above about this fbm (beta dome).
+PAPER_INSTABILITY_FBM = 0.985
+
+
+class Simulation:
+    """One ensemble run on one section.
+
+    Args:
+        section: the initial fbm field (model frame).
+        members: K parameter sets (:class:`~taichi_bone.params.ModelParams`). All share the integrator
+            scheme and substep; every other value may differ.
+        scenario: the load and PTH schedule.
+        labels: K labels for the results.
+        fbm_cap: optional cap on the initial fbm (MODEL_SPEC §11 sensitivity run, e.g. 0.98).
+    """
+
+    def __init__(self, section: Section, members: Sequence[ModelParams], scenario: Scenario,
+                 labels: Sequence[str] | None = None, fbm_cap: float | None = None):
+        if not members:
+            raise BadInput("an ensemble needs at least one parameter set")
+        self.members = list(members)
+        self.K = len(self.members)
+        num = self.members[0].numerics
+        for p in self.members[1:]:
+            if (p.numerics.scheme, p.numerics.dt_day) != (num.scheme, num.dt_day):
+                raise BadInput("all ensemble members must share numerics.scheme and numerics.dt_day; "
+                               "run different substeps as separate simulations")
+        self.section = section
+        self.scenario = scenario
+        self.labels = list(labels) if labels is not None else [f"member{k}" for k in range(self.K)]
+        if len(self.labels) != self.K:
+            raise BadInput(f"got {len(self.labels)} labels for {self.K} members")
+        fbm0, self.y_mm, self.z_mm = section.nodes()
+        if fbm_cap is not None:
+            if not 0 < fbm_cap <= 1:
+                raise BadInput(f"fbm_cap must lie in (0, 1], got {fbm_cap}")
+            fbm0 = np.minimum(fbm0, fbm_cap)
+        self.fbm0 = fbm0
+        self.n = fbm0.size
+        self.area_mm2 = section.area_element_mm2
+        self.t_day = 0.0
+        # Exact steady state of every RVE from its initial fbm, at normal PTH (MODEL_SPEC §5.3).
+        self.state = np.empty((self.K, self.n, 5))
+        for k, p in enumerate(self.members):
+            self.state[k] = cells.steady_state(fbm0, p)
+        self.member_index = np.repeat(np.arange(self.K, dtype=np.int32), self.n)
+        # Reference SEDs: initial fbm, habitual loads (load factor 1) [P eq. mech-stimulus].
+        self.psi0 = {}
+        self._last_beam: list = [None] * self.K
+        self.beam0 = []   # the reference beam solution of every member (t = 0, habitual loads)
+        for k, p in enumerate(self.members):
+            sol = self._beam(k, load_factor=1.0, fbm=fbm0)
+            self.beam0.append(sol)
+            self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
+        self.mu = np.zeros((self.K, self.n))
+        self._integrator = CellIntegrator(scheme=num.scheme)
+        self.dt_day = num.dt_day
+        self.n_substeps_done = 0
+
+    # ----------------------------------------------------------------------------------------- mechanics
+    def _beam(self, k: int, load_factor: float, fbm: np.ndarray | None = None):
+        p = self.members[k]
+        f = self.state[k, :, 4] if fbm is None else fbm
+        return beam_mod.solve_beam(f, self.y_mm, self.z_mm, self.area_mm2, p.micro, p.loads, load_factor=load_factor)
+
+    def update_mechanics(self, k: int) -> None:
+        """Recompute stiffness, NC, beam solution, SEDs and the frozen stimulus of member ``k`` (MODEL_SPEC §8-§9)."""
+        p = self.members[k]
+        sol = self._beam(k, self.scenario.load_at(self.t_day))
+        self._last_beam[k] = sol
+        kind = p.stimulus.kind
+        if kind == "none":
+            self.mu[k] = 0.0
+        else:
+            psi = sol.psi_micro_GPa if kind == "micro" else sol.psi_tissue_GPa
+            self.mu[k] = stimulus.mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
+
+    # ----------------------------------------------------------------------------------------- schedule
+    def mechanics_times(self, k: int) -> np.ndarray:
+        """t = 0, every dt_mech of member k, and every load/hormone change (MODEL_SPEC §10.1, §11)."""
+        dur = self.scenario.duration_days
+        step = self.members[k].numerics.dt_mech_day
+        regular = step * np.arange(0, int(math.floor(dur / step + 1e-9)) + 1)
+        ts = np.unique(np.concatenate([regular, self.scenario.change_times()]))
+        return ts[ts < dur - 1e-9]
+
+    def event_times(self, extra: Sequence[float] = ()) -> np.ndarray:
+        dur = self.scenario.duration_days
+        out_step = self.scenario.output_every_days
+        outputs = out_step * np.arange(0, int(math.floor(dur / out_step + 1e-9)) + 1)
+        ts = [outputs, [dur], list(extra)] + [self.mechanics_times(k) for k in range(self.K)]
+        ts = np.unique(np.round(np.concatenate([np.asarray(t, float) for t in ts]), 9))
+        return ts[(ts >= 0) & (ts <= dur + 1e-9)]
+
+    def _parameter_matrix(self) -> np.ndarray:
+        rows = []
+        for k, p in enumerate(self.members):
+            rows.append(cells.pack_parameters(p, PTH_pM=self.scenario.pth_at(self.t_day, p),
+                                              kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
+                                              lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0))
+        return np.stack(rows)
+
+    # ----------------------------------------------------------------------------------------- output
+    def bone_area_mm2(self) -> np.ndarray:
+        """(K,) total bone area ``Σ fbm ΔA`` over the sub-periosteal domain, marrow included [P §2.7]."""
+        return self.state[:, :, 4].sum(axis=1) * self.area_mm2
+
+    def snapshot(self, mechanics_update: bool) -> Snapshot:
+        f = {name: self.state[:, :, i].copy() for i, name in enumerate(STATE_NAMES) if name != "fbm"}
+        f["fbm"] = self.state[:, :, 4].copy()
+        f["mu"] = self.mu.copy()
+        f["chi_per_day"] = np.stack([cells.turnover(self.state[k], p) for k, p in enumerate(self.members)])
+        f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
+        f["psi_tissue_GPa"] = np.stack([b.psi_tissue_GPa for b in self._last_beam])
+        f["eps_xx"] = np.stack([b.eps_xx for b in self._last_beam])
+        s = {"bone_area_mm2": self.bone_area_mm2(),
+             "load_factor": np.full(self.K, self.scenario.load_at(self.t_day)),
+             "PTH_pM": np.array([self.scenario.pth_at(self.t_day, p) for p in self.members]),
+             "y_nc_mm": np.array([b.y_nc_mm for b in self._last_beam]),
+             "z_nc_mm": np.array([b.z_nc_mm for b in self._last_beam]),
+             "eps1": np.array([b.eps1 for b in self._last_beam]),
+             "kappa2_per_m": np.array([b.kappa2_per_m for b in self._last_beam]),
+             "kappa3_per_m": np.array([b.kappa3_per_m for b in self._last_beam])}
+        return Snapshot(self.t_day, f, s, mechanics_update)
+
+    def n_unstable_start(self) -> np.ndarray:
+        """(K,) RVEs whose initial fbm lies in the paper-preset instability band (s_f > 1; MODEL_SPEC §11)."""
+        return np.array([int((self.fbm0 > PAPER_INSTABILITY_FBM).sum()) if p.bone.s_f > 1 else 0
+                         for p in self.members])
+
+    # ----------------------------------------------------------------------------------------- loop
+    def run(self, on_snapshot: Callable[[Snapshot], None] | None = None, keep_fields: bool = False,
+            progress: Callable[[float, float], None] | None = None, extra_times: Sequence[float] = (),
+            start_day: float = 0.0) -> RunRecord:
+        """Advance the ensemble to the end of the scenario.
+
+        Args:
+            on_snapshot: called with every :class:`Snapshot` as it is produced (write results there).
+            keep_fields: also keep all snapshots in the returned record.
+            progress: called as ``progress(t_day, duration_days)`` after each interval.
+            extra_times: additional snapshot times (days).
+            start_day: resume from this time (state, mu and psi0 must have been restored by the caller).
+        """
+        t_wall = time.perf_counter()
+        events = self.event_times(extra_times)
+        mech = [set(np.round(self.mechanics_times(k), 9).tolist()) for k in range(self.K)]
+        times, areas, snaps = [], [], []
+        compile_s = 0.0
+        for i, t in enumerate(events):
+            if t < start_day - 1e-9:
+                continue
+            if t > self.t_day + 1e-9:
+                span = t - self.t_day
+                t0 = time.perf_counter()
+                params = self._parameter_matrix()
+                nsteps = self._integrator.advance(self.state.reshape(-1, 5), self.mu.reshape(-1),
+                                                  self.member_index, params, span, self.dt_day)
+                if self.n_substeps_done == 0:
+                    compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
+                self.n_substeps_done += nsteps
+                self.t_day = float(t)
+            updated = False
+            if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
+                for k in range(self.K):
+                    if round(float(t), 9) in mech[k] and not (t == start_day and start_day > 0):
+                        self.update_mechanics(k)
+                        updated = True
+            if t == start_day and start_day > 0:
+                # resumed: refresh the diagnostic beam fields without changing the restored frozen stimulus
+                self._last_beam = [self._beam(k, self.scenario.load_at(t)) for k in range(self.K)]
+            snap = self.snapshot(updated)
+            times.append(t)
+            areas.append(snap.series["bone_area_mm2"])
+            if on_snapshot is not None:
+                on_snapshot(snap)
+            if keep_fields:
+                snaps.append(snap)
+            if progress is not None:
+                progress(float(t), self.scenario.duration_days)
+        return RunRecord(times_day=np.asarray(times), bone_area_mm2=np.stack(areas, axis=1), labels=self.labels,
+                         snapshots=snaps, wall_s=time.perf_counter() - t_wall, compile_s=compile_s,
+                         n_rve=self.K * self.n, n_substeps=self.n_substeps_done,
+                         n_unstable_start=self.n_unstable_start())
+
+    def restore(self, t_day: float, fields: dict) -> None:
+        """Restore the state of a written snapshot (resume). ``fields`` holds (K, n) node arrays."""
+        for i, name in enumerate(STATE_NAMES):
+            self.state[:, :, i] = fields[name]
+        self.mu[:] = fields["mu"]
+        self.t_day = float(t_day)
+
+    def describe(self) -> dict:
+        """Metadata written with results: the preset (and its caveat) of every member."""
+        presets = sorted({p.preset for p in self.members})
+        return {"presets": presets, "preset_notes": {name: PRESET_NOTES.get(name, "") for name in presets},
+                "scenario": self.scenario.to_dict(), "labels": self.labels, "n_rve_per_member": self.n,
+                "spacing_mm": self.section.spacing_mm}

@@ -1,0 +1,108 @@
+"""The paper's numerical studies, each one ensemble run (paper §3, Appendix B; MODEL_SPEC §10.4, §11).
+
+* :func:`dt_mech_study`: sensitivity of a 40-year osteoporosis run with feedback to the mechanics
+  update interval (250 d, 1, 2, 5, 10 years), tracking the RVE at y = 0, z = -10 mm from the
+  normal-force centre and the total bone area (Appendix B, Fig. 9).
+* :func:`stimulus_comparison`: osteoporosis without feedback, with the micro (bone-matrix) SED and
+  with the tissue SED (Figs. 6-8).
+* :func:`site_analysis`: where the bone is lost: cortical thirds by depth and distance to the
+  neutral axis, used for the paper's site-specificity statements.
+"""
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .params import PRESET_NOTES, ModelParams
+from .scenarios import YEAR, Scenario, osteoporosis
+from .section import Section
+from .simulation import RunRecord, Simulation
+
+
+def nearest_node(section: Section, y_mm: float, z_mm: float, relative_to_nc: tuple[float, float] = (0.0, 0.0)) -> int:
+    """Index (into ``section.nodes()``) of the node nearest to (y, z) measured from ``relative_to_nc``."""
+    _, y, z = section.nodes()
+    d2 = (y - relative_to_nc[0] - y_mm) ** 2 + (z - relative_to_nc[1] - z_mm) ** 2
+    return int(np.argmin(d2))
+
+
+def dt_mech_study(section: Section, params: ModelParams, dt_mech_days: Sequence[float] = (250.0, YEAR, 2 * YEAR,
+                  5 * YEAR, 10 * YEAR), years: float = 40.0, kind: str = "micro", probe_mm=(0.0, -10.0),
+                  fbm_cap: float | None = None, scenario: Scenario | None = None) -> dict:
+    """Appendix B: osteoporosis with feedback for each mechanics update interval, in one ensemble."""
+    base = params.with_values(stimulus={"kind": kind})
+    members = [base.with_values(numerics={"dt_mech_day": float(d)}) for d in dt_mech_days]
+    scen = scenario or osteoporosis(years)
+    t0 = time.perf_counter()
+    sim = Simulation(section, members, scen, labels=[f"dt_mech={d:g}d" for d in dt_mech_days], fbm_cap=fbm_cap)
+    nc = (sim.beam0[0].y_nc_mm, sim.beam0[0].z_nc_mm)
+    probe = nearest_node(section, probe_mm[0], probe_mm[1], nc)
+    probe_series = []
+    rec = sim.run(on_snapshot=lambda s: probe_series.append(s.fields["fbm"][:, probe].copy()))
+    rel = rec.relative_area_change()
+    final = rel[:, -1]
+    ref_i = int(np.argmin(dt_mech_days))
+    return {"dt_mech_day": list(map(float, dt_mech_days)), "stimulus": kind, "preset": params.preset,
+            "preset_note": PRESET_NOTES.get(params.preset, ""), "years": years,
+            "probe_requested_mm_from_nc": list(probe_mm), "probe_node": probe,
+            "probe_position_mm": [float(sim.y_mm[probe]), float(sim.z_mm[probe])],
+            "times_day": rec.times_day.tolist(), "relative_area_change": rel.tolist(),
+            "probe_fbm": np.stack(probe_series, axis=1).tolist(),
+            "final_loss": (-final).tolist(),
+            "deviation_from_shortest_relative": (np.abs(final - final[ref_i]) / abs(final[ref_i])).tolist(),
+            "wall_s": time.perf_counter() - t0}
+
+
+def stimulus_comparison(section: Section, params: ModelParams, kinds: Sequence[str] = ("none", "micro", "tissue"),
+                        years: float = 40.0, fbm_cap: float | None = None, keep_fields: bool = True
+                        ) -> tuple[RunRecord, Simulation]:
+    """Osteoporosis over ``years`` for each stimulus kind, in one ensemble (paper Figs. 6-8)."""
+    members = [params.with_values(stimulus={"kind": k}) for k in kinds]
+    sim = Simulation(section, members, osteoporosis(years), labels=list(kinds), fbm_cap=fbm_cap)
+    rec = sim.run(keep_fields=keep_fields)
+    return rec, sim
+
+
+def cortical_depth(section: Section, fbm0_nodes: np.ndarray, cortex_threshold: float = 0.5) -> np.ndarray:
+    """Normalised depth s in the cortex per node: 0 at the periosteum, 1 at the endosteum (NaN off the cortex).
+
+    The cortex is the set of section nodes with initial fbm >= ``cortex_threshold`` and the medulla the
+    connected low-fbm region; distances come from Euclidean distance transforms on the node grid
+    (the grid analogue of SCAN_RECIPE §2).
+    """
+    grid = section.scatter(fbm0_nodes)
+    inside = np.isfinite(grid)
+    cortex = inside & (grid >= cortex_threshold)
+    d_p = ndimage.distance_transform_edt(inside)               # to the outside of the section
+    d_e = ndimage.distance_transform_edt(~(inside & ~cortex))  # to the marrow / pores
+    s = np.where(cortex, d_p / np.maximum(d_p + d_e, 1e-12), np.nan)
+    return s[inside]
+
+
+def site_analysis(section: Section, fbm0: np.ndarray, fbm_t: np.ndarray, z_nc_mm: float | None = None,
+                  neutral_band_mm: float = 3.0, far_mm: float = 8.0) -> dict:
+    """Loss of fbm (fbm0 - fbm_t, per node) by cortical third and by distance to the neutral axis.
+
+    With the bending moment along y (AP) the neutral axis is the line z = z_NC, so the distance to it is
+    |z - z_NC|.
+    """
+    s = cortical_depth(section, fbm0)
+    _, _, z = section.nodes()
+    if z_nc_mm is None:
+        z_nc_mm = float(np.average(z, weights=fbm0))
+    loss = fbm0 - fbm_t
+    cort = np.isfinite(s)
+    thirds = [cort & (s >= a) & (s < b) for a, b in ((0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.0 + 1e-9))]
+    dist = np.abs(z - z_nc_mm)
+    near = cort & (dist <= neutral_band_mm)
+    far = cort & (dist >= far_mm)
+    return {"loss_periosteal_third": float(loss[thirds[0]].mean()),
+            "loss_middle_third": float(loss[thirds[1]].mean()),
+            "loss_endosteal_third": float(loss[thirds[2]].mean()),
+            "fbm_periosteal_third": float(fbm_t[thirds[0]].mean()),
+            "loss_near_neutral_axis": float(loss[near].mean()),
+            "loss_far_from_neutral_axis": float(loss[far].mean()),
+            "n_cortex": int(cort.sum()), "n_near": int(near.sum()), "n_far": int(far.sum())}
