@@ -1,0 +1,410 @@
+"""The ``taichi-bone`` command line: one subcommand per job.
+
+Exit codes: 0 success, 2 bad input (one clear sentence, no traceback), 1 other failure (traceback
+only with ``--debug``). Taichi is initialised here, once, from ``--arch`` and ``--precision``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from pathlib import Path
+
+from . import __version__
+
+EPILOG = ("Results always state the parameter preset that made them. The default 'paper' preset relies on an "
+          "inferred implementation convention (s_f = 100 on the fbm equation, MODEL_SPEC §10.3); "
+          "'consistent' uses the fbm equation as printed and recalibrates itself.")
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _init(args):
+    from . import runtime
+    return runtime.init(arch=args.arch, precision=args.precision, threads=args.threads, debug=args.debug_kernels)
+
+
+def _say(args, *msg):
+    if not args.quiet:
+        print(*msg, flush=True)
+
+
+def _resolve(args, extra_sets=()):
+    """Layered configuration: package defaults < --config file < --set overrides < dedicated flags."""
+    from . import config
+    sets = list(getattr(args, "set", None) or []) + list(extra_sets)
+    return config.resolve(file=getattr(args, "config", None), sets=sets)
+
+
+def _flag_sets(args) -> list[str]:
+    sets = []
+    for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
+                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"),
+                      ("scheme", "numerics.scheme"), ("dt", "numerics.dt_day"), ("dt_mech", "numerics.dt_mech_day")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            sets.append(f"{key}={json.dumps(v) if isinstance(v, str) else v}")
+    return sets
+
+
+def _section_from(args, cfg=None):
+    """The section to simulate: --scan / run.scan (image or fbm grid) or the bundled young scan."""
+    from . import scan
+    scan_path = getattr(args, "scan", None) or (cfg.run.scan if cfg is not None else None)
+    spacing = getattr(args, "spacing_mm", None) or (cfg.run.spacing_mm if cfg is not None else 0.8)
+    if not scan_path or scan_path in ("young", "elderly"):
+        return scan.bundled_section(scan_path or "young", spacing_mm=spacing)
+    return scan.load_section(scan_path, spacing_mm=spacing)
+
+
+def _write_json(path: Path, obj) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2, default=float))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- commands
+def cmd_run(args):
+    from . import scenarios
+    from .run import preset_banner, run_case
+    cfg = _resolve(args, _flag_sets(args))
+    rt = _init(args)
+    scen = scenarios.load_scenario(args.scenario) if args.scenario else cfg.scenario_object()
+    if cfg.run.duration_years and args.scenario in ("baseline", "osteoporosis"):
+        scen = scen.with_duration(cfg.run.duration_years * 365.0)
+    section = _section_from(args, cfg)
+    out = Path(args.out or cfg.run.out or f"results/{scen.name}")
+    _say(args, preset_banner([cfg.params]))
+    _say(args, f"{scen.name}: {scen.description}; {section.mask.sum()} RVEs at {section.spacing_mm} mm; "
+               f"stimulus {cfg.params.stimulus.kind}; writing {out}/")
+    summary = run_case(section, cfg.params, scen, out, progress=not args.quiet, dumps=not args.no_dumps,
+                       config_toml=cfg.to_toml(), resume=args.resume, fbm_cap=args.fbm_cap,
+                       runtime_info=rt.to_dict())
+    n_hi = summary.get("n_rve_start_above_0.985", [0])[0]
+    _say(args, f"total bone area {summary['bone_area_initial_mm2'][0]:.2f} -> {summary['bone_area_final_mm2'][0]:.2f}"
+               f" mm² ({100 * summary['relative_area_change_final'][0]:+.3f} %) in {summary['wall_s']:.2f} s")
+    if n_hi:
+        _say(args, f"note: {n_hi} RVEs start above fbm 0.985, where the paper preset is unstable (MODEL_SPEC §11); "
+                   "see --fbm-cap for a sensitivity run")
+    return 0
+
+
+def cmd_calibrate(args):
+    from . import calibration
+    cfg = _resolve(args, _flag_sets(args))
+    _init(args)
+    section = _section_from(args, cfg)
+    out = Path(args.out)
+    results = {}
+    which = ["pth", "kappa-micro", "kappa-tissue", "lambda"] if args.what == "all" else [args.what]
+    for w in which:
+        if w == "pth":
+            r = calibration.calibrate_pth(section, cfg.params, target_loss=args.target or 0.01,
+                                          window_days=args.window_days or 365.0, method=args.method,
+                                          fbm_cap=args.fbm_cap)
+        elif w.startswith("kappa"):
+            kind = w.split("-", 1)[1]
+            r = calibration.calibrate_kappa(section, cfg.params, kind=kind, target_loss=args.target or 0.018,
+                                            window_days=args.window_days or 182.5, method=args.method,
+                                            fbm_cap=args.fbm_cap)
+        else:
+            r = calibration.lambda_study(section, cfg.params, fbm_cap=args.fbm_cap)
+        d = r.to_dict() if hasattr(r, "to_dict") else r
+        results[w] = d
+        _write_json(out / f"calibration_{w}.json", d)
+        if hasattr(r, "fitted"):
+            _say(args, f"{w}: fitted {r.quantity} = {r.fitted:.6g} {r.unit} (achieved {100 * r.achieved:.4f} % for a "
+                       f"target of {100 * r.target:.4f} %; preset {r.preset}; {r.evaluations} runs, {r.wall_s:.1f} s)")
+        else:
+            _say(args, "lambda study: " + ", ".join(f"λ={lam:g}: gain {100 * g:+.3f} %" for lam, g in
+                                                    zip(d["lambda"], d["gain_after_reloading"])))
+    return 0
+
+
+def cmd_study(args):
+    from . import studies
+    cfg = _resolve(args, _flag_sets(args))
+    _init(args)
+    section = _section_from(args, cfg)
+    out = Path(args.out)
+    if args.which == "dt-mech":
+        r = studies.dt_mech_study(section, cfg.params, years=args.years or 40.0, fbm_cap=args.fbm_cap)
+        _write_json(out / "study_dt_mech.json", r)
+        for d, loss, dev in zip(r["dt_mech_day"], r["final_loss"], r["deviation_from_shortest_relative"]):
+            _say(args, f"dt_mech {d:7.1f} d: {r['years']:g}-year loss {100 * loss:.3f} % "
+                       f"(deviation from 250 d: {100 * dev:.2f} % of the loss)")
+    else:
+        rec, sim = studies.stimulus_comparison(section, cfg.params, years=args.years or 40.0, fbm_cap=args.fbm_cap)
+        rel = rec.relative_area_change()
+        r = {"labels": rec.labels, "times_day": rec.times_day.tolist(), "relative_area_change": rel.tolist(),
+             "preset": cfg.params.preset, "sites": {}}
+        for k, lab in enumerate(rec.labels):
+            r["sites"][lab] = studies.site_analysis(section, sim.fbm0, rec.snapshots[-1].fields["fbm"][k])
+            _say(args, f"{lab:>7}: loss after {rec.times_day[-1] / 365:.0f} y {-100 * rel[k, -1]:.2f} %")
+        _write_json(out / "study_stimulus.json", r)
+    return 0
+
+
+def cmd_tables(args):
+    import numpy as np
+
+    from . import cells, micromechanics
+    from .params import preset
+    p = preset(args.preset)
+    f = np.linspace(0.0, 1.0, args.points)
+    mm = micromechanics.tabulate(f, p.micro)
+    inner = (f > 0) & (f < 1)
+    ss = cells.steady_state_table(f[inner], p)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cols = ["fbm", "C1111_GPa", "C1122_GPa", "C1133_GPa", "W_micro_GPa", "chi_per_day", "OCu_pM", "OBu_pM",
+            "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "TGFb_pM", "RANKL_pM", "OPG_pM"]
+    table = {"fbm": f, **{k: np.asarray(v) for k, v in mm.items()}}
+    for k, v in ss.items():
+        full = np.full(f.shape, np.nan)
+        full[inner] = v
+        table[k] = full
+        if k == "chi_per_day":   # the dome vanishes at 0 and 1 [P §2.3]; the cells' steady state is 0 there
+            table[k][~inner] = 0.0
+    with open(out / "tables.csv", "w") as fh:
+        fh.write(",".join(cols) + "\n")
+        for i in range(f.size):
+            fh.write(",".join(f"{table[c][i]:.10g}" for c in cols) + "\n")
+    from . import plots
+    png = plots.fig4(table, out / "tables.png", caption=f"steady state and micromechanics, preset {p.preset}")
+    fac = cells.recalibration_factors(p)
+    _say(args, f"wrote {out / 'tables.csv'} ({f.size} rows) and {png}")
+    _say(args, "Appendix B factors (computed): " + ", ".join(f"{k} = {v:.6g}" for k, v in fac.items()))
+    return 0
+
+
+def cmd_mechanics(args):
+    import numpy as np
+
+    import dataclasses
+
+    from . import beam
+    from .params import preset
+    p = preset(args.preset)
+    _init(args)
+    from . import scan
+    section = scan.load_section(args.input, spacing_mm=args.spacing_mm)
+    loads = p.loads
+    if args.bending_angle_deg is not None:
+        loads = dataclasses.replace(loads, bending_angle_deg=args.bending_angle_deg)
+    fbm, y, z = section.nodes()
+    sol = beam.solve_beam(fbm, y, z, section.area_element_mm2, p.micro, loads, load_factor=args.load_factor)
+    out = Path(args.out)
+    _write_json(out / "mechanics.json", {**sol.to_json_dict(), "preset": p.preset, "n_rve": int(fbm.size),
+                                         "spacing_mm": section.spacing_mm, "load_factor": args.load_factor})
+    from . import fielddump
+    paths = fielddump.mechanics_maps(section, sol, out)
+    _say(args, f"EA = {sol.EA_N:.4g} N, NC at (y, z) = ({sol.y_nc_mm:.3f}, {sol.z_nc_mm:.3f}) mm, "
+               f"eps1 = {sol.eps1:.4g}, kappa2 = {sol.kappa2_per_m:.4g} /m, kappa3 = {sol.kappa3_per_m:.4g} /m")
+    _say(args, f"wrote {out / 'mechanics.json'} and {len(paths)} maps; max Psi_micro {np.max(sol.psi_micro_GPa):.3g} GPa")
+    return 0
+
+
+def cmd_prepare(args):
+    from . import scan
+    orientation = {}
+    if args.rotate_deg is not None:
+        orientation["rotate_deg"] = args.rotate_deg
+    if args.mirror:
+        orientation["mirror"] = True
+    section, _stages = scan.prepare(args.scan, out_dir=args.out, spacing_mm=args.spacing_mm, pixel_um=args.pixel_um,
+                                    threshold=args.threshold, **({"orientation": orientation} if orientation else {}))
+    _say(args, f"wrote {args.out}/fbm.npy: {int(section.mask.sum())} RVEs at {section.spacing_mm} mm")
+    return 0
+
+
+def cmd_generate_scan(args):
+    from . import scan
+    path = scan.generate_scan(args.preset, args.seed, args.pixel_um, args.out)
+    _say(args, f"wrote {path}")
+    return 0
+
+
+def cmd_figures(args):
+    _init(args)
+    from . import figures
+    cfg = _resolve(args, _flag_sets(args))
+    index = figures.make_all(Path(args.out), cfg.params, section=_section_from(args, cfg), years=args.years or 40.0,
+                             quick=args.quick, progress=not args.quiet)
+    _say(args, f"wrote {index}")
+    return 0
+
+
+def cmd_view(args):
+    from . import viewer
+    _say(args, viewer.view(args.result, args.out))
+    return 0
+
+
+def cmd_verify(args):
+    _init(args)
+    from . import verify
+    rows = verify.error_table()
+    print(verify.format_table(rows))
+    return 0
+
+
+def cmd_bench(args):
+    _init(args)
+    from . import bench
+    report = bench.run_all(quick=args.quick, out=Path(args.out), include=args.only)
+    print(bench.format_report(report))
+    return 0
+
+
+def cmd_config(args):
+    from . import config
+    if args.show:
+        print(config.format_config_table(markdown=args.markdown))
+    else:
+        cfg = _resolve(args, _flag_sets(args))
+        print(cfg.to_toml())
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="taichi-bone", description=(
+        "Femur mid-shaft bone remodelling (Lerebours et al. 2016) on Taichi kernels: scans to fbm grids, "
+        "micromechanics and beam theory, cell population dynamics, calibrations and the paper's studies."),
+        epilog=EPILOG)
+    ap.add_argument("--version", action="version", version=f"taichi-bone {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    g = common.add_argument_group("runtime")
+    g.add_argument("--arch", choices=["cpu", "cuda", "auto"], default="cpu", help="Taichi backend (default cpu)")
+    g.add_argument("--precision", choices=["f64", "f32"], default="f64", help="kernel float precision (default f64)")
+    g.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar, no messages")
+    g.add_argument("--debug", action="store_true", help="show tracebacks")
+    g.add_argument("--debug-kernels", action="store_true", help="bounds-checked kernels (slow)")
+    cfgp = argparse.ArgumentParser(add_help=False)
+    c = cfgp.add_argument_group("configuration")
+    c.add_argument("--config", help="TOML case file (layered over the package defaults)")
+    c.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override one configuration value (repeatable), e.g. --set stimulus.kappa_micro_pM_per_day=20")
+    c.add_argument("--preset", choices=["paper", "consistent"], default=None, help="parameter preset (default paper)")
+    c.add_argument("--stimulus", choices=["none", "micro", "tissue"], default=None, help="mechanical stimulus")
+    c.add_argument("--scan", default=None, help="scan image or fbm grid (.npy/.csv/.nc); default: bundled young scan")
+    c.add_argument("--spacing-mm", type=float, default=None, help="model grid spacing (mm, default 0.8)")
+    c.add_argument("--fbm-cap", type=float, default=None, help="cap the initial fbm (sensitivity run, e.g. 0.98)")
+
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_, parents=(common,), **kw):
+        p = sub.add_parser(name, help=help_, description=help_, parents=list(parents), epilog=EPILOG, **kw)
+        p.set_defaults(func=func)
+        return p
+
+    p = add("run", cmd_run, "Run a scenario (baseline, osteoporosis, disuse, or a scenario TOML file) and write "
+                            "result.nc, series.csv, field images and summary.json.", (common, cfgp))
+    p.add_argument("scenario", nargs="?", default=None, help="baseline | osteoporosis | disuse | FILE.toml")
+    p.add_argument("--out", default=None, help="output directory (default results/SCENARIO)")
+    p.add_argument("--years", type=float, default=None, help="duration for baseline/osteoporosis (default 40)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last interval")
+    p.add_argument("--no-dumps", action="store_true", help="do not write field PNGs and the GIF")
+
+    p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %/yr loss), kappa (1.8 % in 6 months of disuse) "
+                                        "or run the lambda study; writes calibration_*.json.", (common, cfgp))
+    p.add_argument("what", choices=["pth", "kappa-micro", "kappa-tissue", "lambda", "all"])
+    p.add_argument("--out", default="results/calibration")
+    p.add_argument("--target", type=float, default=None, help="target loss as a fraction (0.01 = 1 %%)")
+    p.add_argument("--window-days", type=float, default=None, help="calibration window (days)")
+    p.add_argument("--method", choices=["batched", "sequential"], default="batched")
+
+    p = add("study", cmd_study, "The paper's studies: dt-mech (Appendix B) or stimulus (none/micro/tissue over "
+                                "40 years of osteoporosis).", (common, cfgp))
+    p.add_argument("which", choices=["dt-mech", "stimulus"])
+    p.add_argument("--out", default="results/study")
+    p.add_argument("--years", type=float, default=None)
+
+    p = add("tables", cmd_tables, "Tabulate micromechanics and the cells' steady state over fbm (tables.csv + plot).")
+    p.add_argument("--out", required=True)
+    p.add_argument("--points", type=int, default=101, help="fbm grid points from 0 to 1 (>= 101)")
+    p.add_argument("--preset", choices=["paper", "consistent"], default="paper")
+
+    p = add("mechanics", cmd_mechanics, "Beam mechanics of one section: mechanics.json and maps of eps_xx, "
+                                        "Psi_tissue, Psi_micro with the neutral axis.")
+    p.add_argument("input", help="fbm grid (.npy, NaN outside; .csv; .nc) or a scan image")
+    p.add_argument("--out", required=True)
+    p.add_argument("--spacing-mm", type=float, default=0.8, help="grid spacing of an .npy/.csv grid (mm)")
+    p.add_argument("--preset", choices=["paper", "consistent"], default="paper")
+    p.add_argument("--load-factor", type=float, default=1.0)
+    p.add_argument("--bending-angle-deg", type=float, default=None,
+                   help="direction of the bending moment from +y (AP) towards +z (lateral)")
+
+    p = add("prepare", cmd_prepare, "Scan image -> fbm grid: binarise, mask, 2 mm disk average, sample on the "
+                                    "model grid; writes fbm.npy, section.json and stage images.")
+    p.add_argument("scan")
+    p.add_argument("--out", required=True)
+    p.add_argument("--spacing-mm", type=float, default=0.8)
+    p.add_argument("--pixel-um", type=float, default=None, help="pixel size if the file does not store it")
+    p.add_argument("--threshold", default="otsu", help="otsu | binary | a grey level")
+    p.add_argument("--rotate-deg", type=float, default=None, help="rotation that brings anterior to the image top")
+    p.add_argument("--mirror", action="store_true", help="mirror medial/lateral (other side)")
+
+    p = add("generate-scan", cmd_generate_scan, "Generate a seeded synthetic microradiograph (SCAN_RECIPE).")
+    p.add_argument("--preset", choices=["young", "elderly"], default="young")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--pixel-um", type=float, default=14.0)
+    p.add_argument("--out", required=True)
+
+    p = add("figures", cmd_figures, "Reproduce the paper's Figures 4, 6-10 (runs what it needs) with figures.md.",
+            (common, cfgp))
+    p.add_argument("--out", default="results/figures")
+    p.add_argument("--years", type=float, default=None)
+    p.add_argument("--quick", action="store_true", help="short runs on a coarse grid (smoke test)")
+
+    p = add("view", cmd_view, "Interactive viewer of a result (time slider, field selector, profiles); "
+                              "writes pictures when there is no display.")
+    p.add_argument("result")
+    p.add_argument("--out", default=None, help="where to write pictures without a display")
+
+    add("verify", cmd_verify, "Kernel integrators against the SciPy Radau reference: error table.")
+
+    p = add("bench", cmd_bench, "Performance benchmarks (table + JSON).")
+    p.add_argument("--out", default="results/bench")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--only", action="append", default=None, help="run only these benchmark rows")
+
+    p = add("config", cmd_config, "Show every configuration key with units and defaults, or the resolved "
+                                  "configuration of a case.", (common, cfgp))
+    p.add_argument("--show", action="store_true", help="all keys with units, defaults and sources")
+    p.add_argument("--markdown", action="store_true")
+    return ap
+
+
+def main(argv=None) -> int:
+    from .errors import BadInput, UnstableStep
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except BadInput as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"taichi-bone: error: {exc}", file=sys.stderr)
+        return 2
+    except UnstableStep as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"taichi-bone: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("taichi-bone: interrupted; finished intervals are saved (use --resume)", file=sys.stderr)
+        return 1
+    except Exception as exc:  # noqa: BLE001
+        if args.debug:
+            traceback.print_exc()
+        else:
+            print(f"taichi-bone: failed: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+                  file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Coupled simulation on the bundled young scan, `paper` preset (issue 5 'Must show').
+
+These runs are real 40-year simulations of ~900 RVEs; each takes seconds on 2 CPU cores.
+"""
+import numpy as np
+import pytest
+
+from taichi_bone import calibration, scenarios, studies
+from taichi_bone.params import preset
+from taichi_bone.simulation import Simulation
+
+
+@pytest.fixture(scope="module")
+def young():
+    from taichi_bone import scan
+    return scan.bundled_section("young", spacing_mm=0.8)
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return preset("paper")
+
+
+@pytest.fixture(scope="module")
+def comparison(young, paper):
+    return studies.stimulus_comparison(young, paper, years=40.0)
+
+
+def test_baseline_40_years_does_not_drift(young, paper):
+    members = [paper.with_values(stimulus={"kind": k}) for k in ("none", "micro", "tissue")]
+    rec = Simulation(young, members, scenarios.baseline(40.0)).run()
+    drift = np.abs(rec.relative_area_change()).max(axis=1)
+    assert drift.max() < 1e-8, drift
+
+
+def test_first_year_loss_with_published_pth(young, paper):
+    p = paper.with_values(stimulus={"kind": "none"})
+    rec = Simulation(young, [p], scenarios.osteoporosis(1.0)).run()
+    loss = -rec.relative_area_change()[0, -1]
+    assert 0.008 <= loss <= 0.012, loss
+
+
+def test_pth_calibration(young, paper):
+    r = calibration.calibrate_pth(young, paper)
+    assert 2.945 <= r.fitted <= 2.962, r
+    assert abs(r.achieved - 0.01) < 1e-4
+    assert r.preset == "paper" and "inferred" in r.preset_note
+
+
+def test_kappa_calibrations(young, paper):
+    micro = calibration.calibrate_kappa(young, paper, kind="micro")
+    tissue = calibration.calibrate_kappa(young, paper, kind="tissue")
+    assert 14.0 <= micro.fitted <= 28.0, micro.fitted
+    assert 1.0 <= tissue.fitted / micro.fitted <= 1.25, (tissue.fitted, micro.fitted)
+    for r in (micro, tissue):
+        assert abs(r.achieved - 0.018) < 2e-4
+
+
+def test_batched_and_sequential_calibrations_agree(young, paper):
+    b = calibration.calibrate_pth(young, paper, method="batched")
+    s = calibration.calibrate_pth(young, paper, method="sequential")
+    assert abs(b.fitted - s.fitted) < 1e-4
+
+
+def test_consistent_preset_recalibrates_itself(young):
+    c = preset("consistent")
+    pth = calibration.calibrate_pth(young, c)
+    kap = calibration.calibrate_kappa(young, c, kind="micro")
+    # MODEL_SPEC §10.2 quotes 8.24 pM and 1.07e4 pM/day on its synthetic section; the geometry differs.
+    assert 4.0 < pth.fitted < 20.0 and abs(pth.achieved - 0.01) < 1e-4
+    assert 2e3 < kap.fitted < 1e5 and abs(kap.achieved - 0.018) < 2e-4
+    assert pth.preset == "consistent"
+
+
+def test_dt_mech_study(young, paper):
+    r = studies.dt_mech_study(young, paper, years=40.0)
+    dev = np.array(r["deviation_from_shortest_relative"])
+    # 250 d, 1 y and 2 y agree within 1 % of the 40-year loss; 5 and 10 years deviate more than 2 years.
+    assert dev[1] < 0.01 and dev[2] < 0.01, dev
+    assert dev[3] > dev[2] and dev[4] > dev[2], dev
+
+
+def test_site_specificity_osteoporosis(young, paper, comparison):
+    rec, sim = comparison
+    fbm0 = sim.fbm0
+    final = {lab: rec.snapshots[-1].fields["fbm"][k] for k, lab in enumerate(rec.labels)}
+    none = studies.site_analysis(young, fbm0, final["none"])
+    micro = studies.site_analysis(young, fbm0, final["micro"])
+    assert none["loss_endosteal_third"] > none["loss_periosteal_third"]
+    assert micro["loss_endosteal_third"] > micro["loss_periosteal_third"]
+    # with micro feedback the outer third keeps more bone than without feedback
+    assert micro["fbm_periosteal_third"] > none["fbm_periosteal_third"]
+    # and the total loss is smaller with feedback
+    rel = rec.relative_area_change()[:, -1]
+    assert rel[1] > rel[0]
+
+
+def test_disuse_spares_the_neutral_axis(young, paper):
+    p = paper.with_values(stimulus={"kind": "micro"})
+    sim = Simulation(young, [p], scenarios.disuse())
+    rec = sim.run(keep_fields=True, extra_times=[182.5])
+    i = int(np.argmin(np.abs(rec.times_day - 182.5)))
+    z_nc = sim.beam0[0].z_nc_mm
+    site = studies.site_analysis(young, sim.fbm0, rec.snapshots[i].fields["fbm"][0], z_nc_mm=z_nc)
+    assert site["loss_near_neutral_axis"] < site["loss_far_from_neutral_axis"], site
+
+
+def test_ensemble_members_equal_separate_runs(young, paper):
+    a = paper.with_values(stimulus={"kind": "micro"})
+    b = paper.with_values(stimulus={"kind": "none"}, hormones={"PTH_osteoporosis_pM": 2.96})
+    scen = scenarios.osteoporosis(4.0)
+    both = Simulation(young, [a, b], scen).run()
+    sa = Simulation(young, [a], scen).run()
+    sb = Simulation(young, [b], scen).run()
+    np.testing.assert_allclose(both.bone_area_mm2[0], sa.bone_area_mm2[0], rtol=1e-13)
+    np.testing.assert_allclose(both.bone_area_mm2[1], sb.bone_area_mm2[0], rtol=1e-13)
+
+
+def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):
+    sim = Simulation(young, [paper], scenarios.osteoporosis(1.0))
+    n_hi = int(sim.n_unstable_start()[0])
+    assert n_hi == int((sim.fbm0 > 0.985).sum())
+    capped = Simulation(young, [paper], scenarios.osteoporosis(1.0), fbm_cap=0.98)
+    assert capped.fbm0.max() <= 0.98
+    assert capped.n_unstable_start()[0] == 0
