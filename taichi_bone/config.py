@@ -1,0 +1,496 @@
+"""Run configuration: TOML case files layered over the package defaults, and provenance.
+
+Layering (pyro2-style runtime parameters; MODEL_SPEC §0 item 2 and §10.2 for the presets):
+
+1. package defaults: the :class:`~taichi_bone.params.ModelParams` of the chosen preset and the
+   :class:`RunOptions` defaults; the preset is taken from ``--set run.preset=...`` (or ``--set preset=...``),
+   else from the file's ``run.preset`` (or a top-level ``preset``), else ``paper``, and is applied first;
+2. the case file (TOML);
+3. ``--set section.key=value`` overrides, the value parsed as a TOML scalar (a bare word is a string).
+
+Sections: the ``ModelParams`` sections (``cells``, ``bone``, ``micro``, ``loads``, ``stimulus``, ``hormones``,
+``numerics``; keys = dataclass field names), ``run`` (:class:`RunOptions`) and ``scenario`` (a free-form
+table whose known keys ``name``, ``duration_days``, ``PTH_pM`` and ``load_factor`` are validated; the two
+schedules are lists of ``[t_start_day, value]`` pairs). An unknown section or key raises
+:class:`~taichi_bone.errors.BadInput` naming the closest valid name.
+
+The resolved configuration is written back as TOML by :meth:`ResolvedConfig.to_toml` (written here, since
+``tomllib`` only reads) and reading that text back gives an equal configuration.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import difflib
+import importlib.metadata
+import json
+import math
+import platform
+import re
+import subprocess
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from . import __version__
+from .errors import BadInput
+from .params import PRESETS, SECTION_CLASSES, ModelParams, _Checked, param, preset
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "SCENARIO_KEYS",
+    "KeyRow",
+    "ResolvedConfig",
+    "RunOptions",
+    "describe_keys",
+    "format_config_table",
+    "parse_set",
+    "provenance",
+    "resolve",
+    "update_readme_table",
+]
+
+
+@dataclass(frozen=True)
+class RunOptions(_Checked):
+    """How one run is executed (not model parameters): preset, scenario, input, output and backend."""
+
+    preset: str = param("paper", "-", "preset", "[D] MODEL_SPEC §10.2", choices=tuple(sorted(PRESETS)),
+                        doc="parameter preset applied before the case file's values")
+    scenario: str = param("osteoporosis", "-", "scenario", "[P] §2.7",
+                          doc="scenario name (baseline, osteoporosis, spaceflight, ...); see [scenario]")
+    scan: str = param("synthetic", "-", "scan", "[P] §2.5",
+                      doc="microradiograph / µCT slice to build the fbm section from, or 'synthetic'")
+    seed: int = param(0, "-", "seed", "[A]", lo=0, doc="seed of the synthetic scan generator")
+    spacing_mm: float = param(0.8, "mm", "Δy = Δz", "[P] §2.6", lo=0.0, lo_open=True)
+    out: str = param("results", "-", "output folder", "[A]", doc="folder for results.nc, series CSV and pictures")
+    arch: str = param("cpu", "-", "Taichi arch", "[A]", choices=("cpu", "cuda", "auto"))
+    precision: str = param("f64", "-", "float type", "[D] MODEL_SPEC §11", choices=("f64", "f32"))
+    threads: int = param(0, "-", "CPU threads", "[A]", lo=0, doc="0: all cores")
+    duration_years: float = param(40.0, "year", "simulated time", "[P] §3", lo=0.0, lo_open=True)
+    members: int = param(1, "-", "K", "[A]", lo=1, doc="ensemble members run side by side")
+    dump_pictures: bool = param(True, "-", "field PNGs", "[A]", doc="write field pictures per mechanics interval")
+    resume: bool = param(False, "-", "resume", "[A]", doc="continue from the last interval written in out/")
+
+
+#: Known scenario keys and what they hold (the rest of the [scenario] table is passed through).
+SCENARIO_KEYS = {
+    "name": "scenario name (string)",
+    "duration_days": "simulated time (day, > 0)",
+    "PTH_pM": "PTH schedule: list of [t_start_day, PTH (pM, > 0)] pairs",
+    "load_factor": "load schedule: list of [t_start_day, factor (-, >= 0)] pairs",
+}
+
+_TOP_SECTIONS = ("run", "scenario") + ModelParams.SECTIONS
+_CLASSES: dict[str, type] = {"run": RunOptions, **SECTION_CLASSES}
+
+
+@dataclass(frozen=True)
+class ResolvedConfig:
+    """One run's complete configuration: model parameters, run options and the scenario table."""
+
+    params: ModelParams
+    run: RunOptions = field(default_factory=RunOptions)
+    scenario: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Nested plain dict ``{section: {key: value}}`` (the TOML layout)."""
+        out = {"run": dataclasses.asdict(self.run)}
+        for name in ModelParams.SECTIONS:
+            out[name] = dataclasses.asdict(getattr(self.params, name))
+        out["scenario"] = _plain(self.scenario)
+        return out
+
+    def to_toml(self) -> str:
+        """The complete resolved configuration as TOML text; :func:`resolve` of it gives an equal config."""
+        head = [f"# taichi-bone {__version__} resolved configuration (preset {self.run.preset!r})",
+                "# layering: preset defaults < case file < --set overrides", ""]
+        return "\n".join(head) + _dump_toml(self.to_dict())
+
+    def write(self, path) -> Path:
+        """Write :meth:`to_toml` to ``path`` and return it."""
+        p = Path(path)
+        p.write_text(self.to_toml(), encoding="utf-8")
+        return p
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Resolution
+# ----------------------------------------------------------------------------------------------------------
+
+def _suggest(name: str, valid) -> str:
+    """``"; did you mean 'x'?"`` with the closest valid names (difflib, then names starting with ``name``)."""
+    valid = list(valid)
+    close = difflib.get_close_matches(name, valid, n=2, cutoff=0.5)
+    close += [v for v in valid if v.lower().startswith(name.lower()) and v not in close]
+    if not close:
+        return ""
+    return "; did you mean " + " or ".join(repr(c) for c in close[:3]) + "?"
+
+
+def _unknown_key(section: str, key: str) -> BadInput:
+    valid = [f.name for f in fields(_CLASSES[section])]
+    hint = _suggest(key, valid)
+    if not hint:  # the right key in the wrong section?
+        elsewhere = [s for s, c in _CLASSES.items() if key in {f.name for f in fields(c)}]
+        if elsewhere:
+            hint = f"; did you mean {elsewhere[0]}.{key}?"
+        else:
+            hint = f"; valid keys: {', '.join(valid)}"
+    return BadInput(f"unknown key {key!r} in section [{section}]{hint}")
+
+
+def _unknown_section(name: str) -> BadInput:
+    hint = _suggest(name, _TOP_SECTIONS) or f"; valid sections: {', '.join(_TOP_SECTIONS)}"
+    return BadInput(f"unknown configuration section [{name}]{hint}")
+
+
+def _coerce(section: str, f: dataclasses.Field, value: Any) -> Any:
+    """Check the TOML value's type against the dataclass field and convert int -> float where fitting."""
+    where = f"{section}.{f.name}"
+    kind = type(f.default)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise BadInput(f"{where} must be true or false, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise BadInput(f"{where} must be a number ({f.metadata.get('unit', '-')}), got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BadInput(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise BadInput(f"{where} must be a string, got {value!r}; quote it in TOML")
+        return value
+    return value
+
+
+def _check_table(section: str, table: Any) -> dict:
+    if not isinstance(table, dict):
+        raise BadInput(f"[{section}] must be a table of key = value lines, got {table!r}")
+    if section == "scenario":
+        return dict(table)
+    by_name = {f.name: f for f in fields(_CLASSES[section])}
+    out = {}
+    for k, v in table.items():
+        if k not in by_name:
+            raise _unknown_key(section, k)
+        out[k] = _coerce(section, by_name[k], v)
+    return out
+
+
+def _normalise(doc: dict, origin: str) -> dict:
+    """Validate the sections of one layer; a top-level ``preset`` is folded into ``run``."""
+    doc = dict(doc)
+    layer: dict[str, dict] = {}
+    if "preset" in doc:
+        top = doc.pop("preset")
+        if isinstance(doc.get("run"), dict) and "preset" in doc["run"] and doc["run"]["preset"] != top:
+            raise BadInput(f"{origin} sets preset twice ({top!r} and run.preset = {doc['run']['preset']!r}); "
+                           "keep one")
+        layer.setdefault("run", {})["preset"] = top
+    for name, table in doc.items():
+        if name not in _TOP_SECTIONS:
+            if not isinstance(table, dict):
+                raise BadInput(f"{origin}: top-level key {name!r} is not a section; write it as "
+                               f"[section] {name} = ...{_suggest(name, _TOP_SECTIONS)}")
+            raise _unknown_section(name)
+        layer.setdefault(name, {}).update(_check_table(name, table))
+    if "run" in layer and "preset" in layer["run"]:
+        _coerce("run", next(f for f in fields(RunOptions) if f.name == "preset"), layer["run"]["preset"])
+    return layer
+
+
+def parse_set(item: str) -> tuple[str, str, Any]:
+    """Parse one ``section.key=value`` override; the value is a TOML scalar (or array), a bare word a string.
+
+    ``preset=consistent`` (no section) is read as ``run.preset``.
+    """
+    if "=" not in item:
+        raise BadInput(f"override {item!r} has no '='; write it as section.key=value, e.g. bone.s_f=1")
+    lhs, raw = item.split("=", 1)
+    lhs, raw = lhs.strip(), raw.strip()
+    if lhs == "preset":
+        section, key = "run", "preset"
+    else:
+        if lhs.count(".") != 1 or not all(lhs.split(".")):
+            raise BadInput(f"override {item!r}: the name must be section.key (e.g. numerics.dt_day), got {lhs!r}")
+        section, key = lhs.split(".")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if re.fullmatch(r"[A-Za-z_][\w./:\\-]*", raw):
+            value = raw  # a bare word: cuda, tissue, ./scan.png
+        else:
+            raise BadInput(f"override {item!r}: cannot read {raw!r} as a TOML value; quote strings, "
+                           "write numbers as 1.0 or 1e-3, arrays as [[0, 2.954]]") from None
+    return section, key, value
+
+
+def _validate_schedule(name: str, value: Any, lo: float, lo_open: bool) -> list:
+    if not isinstance(value, list) or not value:
+        raise BadInput(f"scenario.{name} must be a non-empty list of [t_start_day, value] pairs, got {value!r}")
+    out, last_t = [], -math.inf
+    for pair in value:
+        if (not isinstance(pair, list) or len(pair) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in pair)):
+            raise BadInput(f"scenario.{name}: entry {pair!r} is not a [t_start_day, value] pair of numbers")
+        t, v = float(pair[0]), float(pair[1])
+        if not (math.isfinite(t) and math.isfinite(v)):
+            raise BadInput(f"scenario.{name}: entry {pair!r} is not finite; give finite numbers")
+        if t < 0 or t <= last_t:
+            raise BadInput(f"scenario.{name}: start times must be >= 0 and strictly increasing, got {t} after "
+                           f"{last_t}; sort the pairs by time")
+        if v < lo or (lo_open and v == lo):
+            rel = ">" if lo_open else ">="
+            raise BadInput(f"scenario.{name}: value {v} at t = {t} day must be {rel} {lo}")
+        out.append([t, v])
+        last_t = t
+    return out
+
+
+def validate_scenario(table: dict) -> dict:
+    """Check the known keys of a ``[scenario]`` table (see :data:`SCENARIO_KEYS`); others pass through."""
+    out = dict(table)
+    if "name" in out and not isinstance(out["name"], str):
+        raise BadInput(f"scenario.name must be a string, got {out['name']!r}")
+    if "duration_days" in out:
+        d = out["duration_days"]
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (math.isfinite(d) and d > 0):
+            raise BadInput(f"scenario.duration_days must be a positive number of days, got {d!r}")
+        out["duration_days"] = float(d)
+    if "PTH_pM" in out:
+        out["PTH_pM"] = _validate_schedule("PTH_pM", out["PTH_pM"], 0.0, True)
+    if "load_factor" in out:
+        out["load_factor"] = _validate_schedule("load_factor", out["load_factor"], 0.0, False)
+    return out
+
+
+def _read_file(file) -> dict:
+    p = Path(file)
+    if not p.is_file():
+        raise BadInput(f"configuration file {str(p)!r} does not exist; check the path")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise BadInput(f"configuration file {str(p)!r} is not valid TOML ({e}); fix the line it names") from None
+    except UnicodeDecodeError:
+        raise BadInput(f"configuration file {str(p)!r} is not UTF-8 text; save it as UTF-8") from None
+
+
+def resolve(file=None, sets=(), *, text: str | None = None) -> ResolvedConfig:
+    """Resolve a configuration: preset defaults < case file < ``--set`` overrides.
+
+    Args:
+        file: path of a TOML case file, or None.
+        sets: ``section.key=value`` strings, applied in order (later wins).
+        text: TOML text used instead of ``file`` (for tests and embedded cases).
+
+    Returns:
+        The :class:`ResolvedConfig`; every value passes the dataclass range checks.
+
+    Raises:
+        BadInput: unreadable file, unknown section or key (with the closest valid name), wrong type,
+            out-of-range value, malformed override or scenario schedule.
+    """
+    if file is not None and text is not None:
+        raise BadInput("give either a configuration file or TOML text, not both")
+    doc = tomllib.loads(text) if text is not None else (_read_file(file) if file is not None else {})
+    file_layer = _normalise(doc, "the configuration file")
+    set_layer: dict[str, dict] = {}
+    for item in sets:
+        section, key, value = parse_set(item)
+        one = _normalise({section: {key: value}} if section != "run" or key != "preset" else {"preset": value},
+                         f"--set {item!r}")
+        for s, t in one.items():
+            set_layer.setdefault(s, {}).update(t)
+
+    preset_name = set_layer.get("run", {}).get("preset", file_layer.get("run", {}).get("preset", "paper"))
+    params = preset(preset_name)
+    run_values: dict = {}
+    scenario: dict = {}
+    for layer in (file_layer, set_layer):
+        sections = {k: v for k, v in layer.items() if k in ModelParams.SECTIONS}
+        if sections:
+            params = params.with_values(**sections)
+        run_values.update(layer.get("run", {}))
+        scenario.update(layer.get("scenario", {}))
+    run_values["preset"] = preset_name
+    run = RunOptions(**run_values)
+    return ResolvedConfig(params=params, run=run, scenario=validate_scenario(scenario))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# TOML writer (tomllib only reads)
+# ----------------------------------------------------------------------------------------------------------
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else json.dumps(k, ensure_ascii=False)
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        r = repr(v)
+        return r if any(c in r for c in ".eEn") else r + ".0"
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # JSON escapes are valid TOML basic-string escapes
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_key(str(k))} = {_value(x)}" for k, x in v.items()) + "}"
+    raise BadInput(f"cannot write {v!r} ({type(v).__name__}) to TOML; use numbers, strings, booleans, lists")
+
+
+def _plain(obj: Any) -> Any:
+    """Convert NumPy scalars/arrays and tuples into plain TOML-able Python values."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _plain(obj.tolist())
+    return obj
+
+
+def _dump_toml(doc: dict) -> str:
+    """Write a ``{section: {key: value}}`` dict as TOML (sections as tables, nested dicts inline)."""
+    lines = []
+    for section, table in doc.items():
+        lines.append(f"[{_key(section)}]")
+        for k, v in table.items():
+            lines.append(f"{_key(str(k))} = {_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Key table (README parameter table, `taichi-bone config --show`)
+# ----------------------------------------------------------------------------------------------------------
+
+class KeyRow(NamedTuple):
+    section: str
+    key: str
+    default: Any
+    unit: str
+    symbol: str
+    source: str
+
+
+def describe_keys(config: ResolvedConfig | None = None) -> list[KeyRow]:
+    """One row per configuration key, from the dataclass metadata.
+
+    Args:
+        config: values to show in the ``default`` column; None: the package defaults (``paper`` preset).
+    """
+    cfg = config or resolve()
+    rows = []
+    objs = {"run": cfg.run, **{s: getattr(cfg.params, s) for s in ModelParams.SECTIONS}}
+    for section, obj in objs.items():
+        for f in fields(obj):
+            md = f.metadata
+            rows.append(KeyRow(section, f.name, getattr(obj, f.name), md.get("unit", ""), md.get("symbol", ""),
+                               md.get("source", "")))
+    return rows
+
+
+def _cell(v: Any) -> str:
+    s = _value(v) if not isinstance(v, str) else v
+    return s.replace("|", "\\|")
+
+
+def format_config_table(config: ResolvedConfig | None = None, markdown: bool = True) -> str:
+    """The key table as Markdown (README) or aligned plain text (``taichi-bone config --show``)."""
+    header = ("section", "key", "value", "unit", "symbol", "source")
+    body = [(r.section, r.key, _cell(r.default), r.unit, r.symbol, r.source) for r in describe_keys(config)]
+    if markdown:
+        out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        out += ["| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |" for row in body]
+        return "\n".join(out) + "\n"
+    widths = [max(len(str(r[i])) for r in [header, *body]) for i in range(len(header))]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join(fmt.format(*map(str, r)).rstrip() for r in [header, *body]) + "\n"
+
+
+README_START, README_END = "<!-- params:start -->", "<!-- params:end -->"
+
+
+def update_readme_table(readme_path) -> bool:
+    """Regenerate the parameter table between ``<!-- params:start -->`` and ``<!-- params:end -->``.
+
+    Returns:
+        True when the file changed.
+    """
+    p = Path(readme_path)
+    text = p.read_text(encoding="utf-8")
+    i, j = text.find(README_START), text.find(README_END)
+    if i < 0 or j < i:
+        raise BadInput(f"{str(p)!r} lacks the markers {README_START} ... {README_END}; add them where the "
+                       "parameter table belongs")
+    new = text[:i + len(README_START)] + "\n" + format_config_table(markdown=True) + text[j:]
+    if new != text:
+        p.write_text(new, encoding="utf-8")
+    return new != text
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Provenance
+# ----------------------------------------------------------------------------------------------------------
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _git(*args: str) -> str | None:
+    try:
+        r = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                           timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def provenance() -> dict:
+    """Where a result came from: package version, git commit (when in a checkout), library versions, date."""
+    import numpy
+
+    commit = _git("rev-parse", "HEAD")
+    dirty = None
+    if commit:
+        status = _git("status", "--porcelain", "--untracked-files=no")
+        dirty = bool(status) if status is not None else None
+    return {
+        "package": "taichi-bone",
+        "version": __version__,
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "taichi": _version("taichi"),
+        "netCDF4": _version("netCDF4"),
+        "platform": platform.platform(),
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }

@@ -1,0 +1,515 @@
+"""Results on disk: a NetCDF4 file written as each mechanics interval finishes, and a light reader.
+
+The staggered scheme of the paper (§2.4, Fig. 2; MODEL_SPEC §11) produces one snapshot per mechanics
+interval. :class:`ResultWriter` appends it to the file and flushes it to disk at once, so an interrupted run
+keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
+the per-member series (bone area, loads, PTH, ...) grows next to the file at the same time.
+
+Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
+
+* dimensions ``member`` (K ensemble members), ``time`` (unlimited), ``y`` (ny), ``z`` (nz);
+* coordinates ``member(member)``, ``time_day(time)``, ``y_mm(y)``, ``z_mm(z)`` (model frame: y
+  antero-posterior, +y anterior; z medio-lateral, +z lateral; MODEL_SPEC §1);
+* snapshot grids ``(member, time, y, z)``, NaN outside the section: see :data:`FIELDS`;
+* snapshot series ``(member, time)``: see :data:`SERIES`;
+* static ``mask(y, z)`` int8, ``fbm_initial(y, z)`` and the per-member parameters ``(member,)`` the caller
+  gives (for instance ``PTH_pM``, ``kappa``, ``lambda``, ``dt_mech_day``);
+* global attributes: whatever the caller passes (``preset``, ``preset_note``, ``config_toml``,
+  ``scenario_json``, ``params_json``, ``provenance``, ``arch``, ``precision``, ``title``; dicts are stored
+  as JSON), plus ``Conventions = 'CF-1.8'``, the section geometry and the creation date.
+
+A snapshot counts as written once its ``time_day`` is: the writer stores it last, after the fields and the
+series, then syncs the file. Readers ignore trailing records whose ``time_day`` is still the NaN fill.
+
+This module depends only on NumPy, netCDF4 and :mod:`taichi_bone.section` (the bottom layer of STYLE.md).
+"""
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+# Readers (the viewer, a second process) must be able to open a file that a running simulation holds open.
+os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")
+
+import netCDF4
+import numpy as np
+
+from .errors import BadInput
+from .section import Section
+
+__all__ = ["FIELDS", "SERIES", "Result", "ResultWriter", "csv_path_for", "guess_units", "open_result"]
+
+#: Snapshot grid variables: name -> (units, long_name).
+FIELDS: dict[str, tuple[str, str]] = {
+    "fbm": ("1", "bone matrix volume fraction"),
+    "OCp_pM": ("pM", "precursor osteoclast density"),
+    "OCa_pM": ("pM", "active osteoclast density"),
+    "OBp_pM": ("pM", "precursor osteoblast density"),
+    "OBa_pM": ("pM", "active osteoblast density"),
+    "mu": ("1", "mechanical stimulus mu = (Psi - Psi0) / (Psi0 + K) of the run's SED"),
+    "mu_micro": ("1", "mechanical stimulus from the microscopic (bone matrix) SED"),
+    "mu_tissue": ("1", "mechanical stimulus from the tissue SED"),
+    "chi_per_day": ("1/day", "turnover rate chi_BV(fbm)"),
+    "psi_micro_GPa": ("GPa", "bone matrix (microscopic) strain energy density"),
+    "psi_tissue_GPa": ("GPa", "tissue strain energy density"),
+    "eps_xx": ("1", "axial tissue strain eps_xx"),
+}
+
+#: Snapshot series per member: name -> (units, long_name).
+SERIES: dict[str, tuple[str, str]] = {
+    "bone_area_mm2": ("mm2", "total bone area of the section, sum of fbm dA"),
+    "load_factor": ("1", "load factor applied to the normal loads"),
+    "PTH_pM": ("pM", "PTH concentration"),
+    "y_nc_mm": ("mm", "y of the normal force centre"),
+    "z_nc_mm": ("mm", "z of the normal force centre"),
+    "eps1": ("1", "axial strain at the normal force centre"),
+    "kappa2_per_m": ("1/m", "curvature kappa_2 (about y)"),
+    "kappa3_per_m": ("1/m", "curvature kappa_3 (about z)"),
+}
+
+_SUFFIX_UNITS = (("_pM_per_day", "pM/day"), ("_per_pM", "1/pM"), ("_per_day", "1/day"), ("_per_m", "1/m"),
+                 ("_pM", "pM"), ("_day", "day"), ("_GPa", "GPa"), ("_mm2", "mm2"), ("_mm", "mm"), ("_N", "N"),
+                 ("_Nm", "N m"), ("_deg", "degree"), ("_years", "year"))
+
+
+def guess_units(name: str) -> str:
+    """Units from the name's suffix (``kappa_pM_per_day`` -> ``pM/day``); ``'1'`` when none matches."""
+    for suffix, unit in _SUFFIX_UNITS:
+        if name.endswith(suffix):
+            return unit
+    return {"kappa": "pM/day", "lambda": "1"}.get(name, "1")
+
+
+def csv_path_for(path) -> Path:
+    """The series CSV that goes with a result file: ``results.nc`` -> ``results_series.csv``."""
+    p = Path(path)
+    return p.with_name(p.stem + "_series.csv")
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _attr_value(v: Any) -> Any:
+    if isinstance(v, (dict, list, tuple)):
+        return json.dumps(v, default=_json_default)
+    if isinstance(v, bool):
+        return int(v)
+    if v is None:
+        return ""
+    if isinstance(v, (str, int, float, np.integer, np.floating)):
+        return v
+    return str(v)
+
+
+def _json_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return str(o)
+
+
+class ResultWriter:
+    """Append one snapshot per mechanics interval to a NetCDF4 file (and its series CSV), syncing each time.
+
+    Args:
+        path: the ``.nc`` file to create (overwritten if present; use :meth:`resume` to continue one).
+        section: the simulated :class:`~taichi_bone.section.Section` (grid, mask, coordinates, initial fbm).
+        members: per-member parameters ``{name: (K,) array}`` (or ``{name: ((K,) array, units)}``), stored as
+            ``(member,)`` variables; K is their common length.
+        attrs: global attributes (dicts and lists are stored as JSON text).
+        n_members: K when ``members`` is empty (default 1).
+        extra_fields, extra_series: more snapshot variables ``{name: (units, long_name)}``.
+        write_csv: also grow the series CSV (:func:`csv_path_for`).
+    """
+
+    def __init__(self, path, section: Section, members: Mapping[str, Any] | None = None,
+                 attrs: Mapping[str, Any] | None = None, *, n_members: int | None = None,
+                 extra_fields: Mapping[str, tuple[str, str]] | None = None,
+                 extra_series: Mapping[str, tuple[str, str]] | None = None, write_csv: bool = True,
+                 _open: netCDF4.Dataset | None = None):
+        self.path = Path(path)
+        self.section = section
+        self.csv_path = csv_path_for(self.path) if write_csv else None
+        if _open is not None:  # resume
+            self._ds = _open
+            self._read_schema()
+            return
+        members = dict(members or {})
+        vals = {}
+        for name, v in members.items():
+            arr, units = (v if isinstance(v, tuple) and len(v) == 2 and isinstance(v[1], str) else (v, None))
+            arr = np.atleast_1d(np.asarray(arr))
+            if arr.ndim != 1:
+                raise BadInput(f"member parameter {name!r} must be a (K,) array, got shape {arr.shape}")
+            vals[name] = (arr, units or guess_units(name))
+        sizes = {a.shape[0] for a, _ in vals.values()}
+        if len(sizes) > 1:
+            raise BadInput(f"member parameters have different lengths {sorted(sizes)}; give one value per member")
+        k = sizes.pop() if sizes else (n_members or 1)
+        if n_members is not None and n_members != k:
+            raise BadInput(f"n_members = {n_members} but the member parameters have length {k}")
+        self.fields = {**FIELDS, **dict(extra_fields or {})}
+        self.series = {**SERIES, **dict(extra_series or {})}
+        self.n_members = int(k)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+        ds.set_auto_mask(False)
+        self._ds = ds
+        try:
+            self._define(ds, section, vals, dict(attrs or {}))
+        except Exception:
+            ds.close()
+            raise
+        ds.sync()
+        self._n = 0
+        self._last_time = -math.inf
+        if self.csv_path is not None:
+            with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
+                csv.writer(f).writerow(self._csv_header())
+
+    # -- schema -----------------------------------------------------------------------------------------
+    def _define(self, ds, section: Section, members: dict, attrs: dict) -> None:
+        ny, nz = section.shape
+        k = self.n_members
+        ds.createDimension("member", k)
+        ds.createDimension("time", None)
+        ds.createDimension("y", ny)
+        ds.createDimension("z", nz)
+        v = ds.createVariable("member", "i4", ("member",))
+        v.long_name = "ensemble member index"
+        v[:] = np.arange(k, dtype=np.int32)
+        v = ds.createVariable("time_day", "f8", ("time",), fill_value=np.nan)
+        v.units, v.long_name, v.axis = "day", "simulated time since the start of the scenario", "T"
+        y = section.y0_mm + section.spacing_mm * np.arange(ny)
+        z = section.z0_mm + section.spacing_mm * np.arange(nz)
+        for name, axis, vals, ln in (("y_mm", "y", y, "antero-posterior coordinate y (+ anterior), model frame"),
+                                     ("z_mm", "z", z, "medio-lateral coordinate z (+ lateral), model frame")):
+            v = ds.createVariable(name, "f8", (axis,))
+            v.units, v.long_name, v.axis = "mm", ln, axis.upper()
+            v[:] = vals
+        v = ds.createVariable("mask", "i1", ("y", "z"))
+        v.long_name = "1 inside the sub-periosteal section, 0 outside"
+        v.flag_values, v.flag_meanings = np.array([0, 1], dtype=np.int8), "outside inside"
+        v.coordinates = "y_mm z_mm"
+        v[:] = section.mask.astype(np.int8)
+        v = ds.createVariable("fbm_initial", "f8", ("y", "z"), fill_value=np.nan)
+        v.units, v.long_name, v.coordinates = "1", "initial bone matrix volume fraction (the input section)", \
+            "y_mm z_mm"
+        v[:] = np.asarray(section.fbm, dtype=np.float64)
+        for name, (arr, units) in members.items():
+            dtype = "i8" if arr.dtype.kind in "iu" else "f8"
+            v = ds.createVariable(f"param_{name}", dtype, ("member",))
+            v.units, v.long_name = units, f"per-member parameter {name}"
+            v.parameter_name = name
+            v[:] = arr.astype(np.float64 if dtype == "f8" else np.int64)
+        ny_, nz_ = section.shape
+        for name, (units, ln) in self.fields.items():
+            v = ds.createVariable(name, "f8", ("member", "time", "y", "z"), fill_value=np.nan, zlib=True,
+                                  complevel=4, shuffle=True, chunksizes=(1, 1, ny_, nz_))
+            v.units, v.long_name, v.coordinates = units, ln, "time_day y_mm z_mm"
+        for name, (units, ln) in self.series.items():
+            v = ds.createVariable(name, "f8", ("member", "time"), fill_value=np.nan, chunksizes=(k, 64))
+            v.units, v.long_name, v.coordinates = units, ln, "time_day"
+        ds.setncatts({str(a): _attr_value(b) for a, b in attrs.items()})
+        ds.Conventions = "CF-1.8"
+        if "title" not in attrs:
+            ds.title = "taichi-bone femur mid-shaft remodelling run (Lerebours et al. 2016)"
+        ds.history = f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} created by taichi-bone"
+        ds.spacing_mm = float(section.spacing_mm)
+        ds.y0_mm, ds.z0_mm = float(section.y0_mm), float(section.z0_mm)
+        ds.section_meta_json = json.dumps(section.meta, default=_json_default)
+        ds.field_names = " ".join(self.fields)
+        ds.series_names = " ".join(self.series)
+
+    def _read_schema(self) -> None:
+        ds = self._ds
+        self.fields = {n: (ds[n].units, ds[n].long_name) for n in ds.field_names.split()}
+        self.series = {n: (ds[n].units, ds[n].long_name) for n in ds.series_names.split()}
+        self.n_members = len(ds.dimensions["member"])
+        t = _arr(ds["time_day"]).astype(np.float64)
+        n = _n_complete(t)
+        self._n = n
+        self._last_time = float(t[n - 1]) if n else -math.inf
+        if self.csv_path is not None:  # rebuild the CSV from the complete records (it may lag one append)
+            with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
+                w = csv.writer(f)
+                w.writerow(self._csv_header())
+                data = {s: np.asarray(ds[s][:, :n], dtype=np.float64) for s in self.series}
+                for i in range(n):
+                    for m in range(self.n_members):
+                        w.writerow(self._csv_row(t[i], m, {s: data[s][m, i] for s in self.series}))
+
+    # -- writing ----------------------------------------------------------------------------------------
+    @property
+    def n_written(self) -> int:
+        """Number of complete snapshots in the file."""
+        return self._n
+
+    @property
+    def last_time_day(self) -> float | None:
+        return None if self._n == 0 else self._last_time
+
+    def _grid(self, name: str, a) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float64)
+        k, (ny, nz) = self.n_members, self.section.shape
+        n = int(self.section.mask.sum())
+        if a.shape == (k, ny, nz):
+            return a
+        if a.shape == (k, n) or (k == 1 and a.shape == (n,)):
+            out = np.full((k, ny, nz), np.nan)
+            out[:, self.section.mask] = a.reshape(k, n)
+            return out
+        if k == 1 and a.shape == (ny, nz):
+            return a[None]
+        raise BadInput(f"field {name!r} has shape {a.shape}; expected (K, n) = ({k}, {n}) node values or "
+                       f"(K, ny, nz) = ({k}, {ny}, {nz}) grids")
+
+    def append(self, time_day: float, fields: Mapping[str, Any] | None = None,
+               series: Mapping[str, Any] | None = None) -> int:
+        """Write one snapshot and flush it to disk.
+
+        Args:
+            time_day: simulated time of the snapshot (day), strictly after the previous one.
+            fields: ``{name: (K, n) node values (row-major over the mask, as Section.nodes()) or (K, ny, nz)}``;
+                names from :data:`FIELDS` (or ``extra_fields``); fields not given stay NaN.
+            series: ``{name: (K,) values or a scalar}``; names from :data:`SERIES` (or ``extra_series``).
+
+        Returns:
+            The index of the snapshot written.
+        """
+        fields, series = dict(fields or {}), dict(series or {})
+        t = float(time_day)
+        if not math.isfinite(t) or t <= self._last_time:
+            raise BadInput(f"snapshot time {time_day!r} day must be finite and after the last one "
+                           f"({self._last_time} day)")
+        for name in fields:
+            if name not in self.fields:
+                raise BadInput(f"unknown field {name!r}; known fields: {', '.join(self.fields)} "
+                               "(declare others with extra_fields=)")
+        for name in series:
+            if name not in self.series:
+                raise BadInput(f"unknown series {name!r}; known series: {', '.join(self.series)} "
+                               "(declare others with extra_series=)")
+        grids = {name: self._grid(name, a) for name, a in fields.items()}
+        vals = {}
+        for name, a in series.items():
+            a = np.broadcast_to(np.asarray(a, dtype=np.float64), (self.n_members,))
+            vals[name] = a
+        i, ds = self._n, self._ds
+        if i < len(ds.dimensions["time"]):  # overwriting an incomplete record left by a crash: clear it
+            k, (ny, nz) = self.n_members, self.section.shape
+            for name in self.fields:
+                grids.setdefault(name, np.full((k, ny, nz), np.nan))
+            for name in self.series:
+                vals.setdefault(name, np.full(k, np.nan))
+        for name, g in grids.items():
+            ds[name][:, i, :, :] = g
+        for name, a in vals.items():
+            ds[name][:, i] = a
+        ds["time_day"][i] = t  # last: marks the snapshot complete
+        ds.sync()
+        _fsync(self.path)
+        self._n, self._last_time = i + 1, t
+        if self.csv_path is not None:
+            with open(self.csv_path, "a", newline="", encoding="utf-8") as f:
+                w = csv.writer(f)
+                for m in range(self.n_members):
+                    w.writerow(self._csv_row(t, m, {s: (vals[s][m] if s in vals else np.nan)
+                                                    for s in self.series}))
+                f.flush()
+                os.fsync(f.fileno())
+        return i
+
+    def _csv_header(self) -> list[str]:
+        return ["time_day", "member", *self.series]
+
+    @staticmethod
+    def _csv_row(t, m, values: dict) -> list:
+        return [repr(float(t)), m, *(repr(float(v)) if np.isfinite(v) else "" for v in values.values())]
+
+    def set_attrs(self, **attrs) -> None:
+        """Add or change global attributes (e.g. a final status) and sync."""
+        self._ds.setncatts({k: _attr_value(v) for k, v in attrs.items()})
+        self._ds.sync()
+
+    # -- lifetime ---------------------------------------------------------------------------------------
+    @classmethod
+    def resume(cls, path, write_csv: bool = True) -> ResultWriter:
+        """Reopen a result file to append after its last complete snapshot (incomplete ones are overwritten)."""
+        p = Path(path)
+        if not p.is_file():
+            raise BadInput(f"cannot resume: {str(p)!r} does not exist; start a new run instead")
+        try:
+            ds = netCDF4.Dataset(p, "a")
+            ds.set_auto_mask(False)
+        except OSError as e:
+            raise BadInput(f"cannot resume: {str(p)!r} is not a readable NetCDF4 result ({e})") from None
+        if "field_names" not in ds.ncattrs():
+            ds.close()
+            raise BadInput(f"cannot resume: {str(p)!r} is not a taichi-bone result file")
+        return cls(p, _section_from(ds), write_csv=write_csv, _open=ds)
+
+    def close(self) -> None:
+        if self._ds is not None and self._ds.isopen():
+            self._ds.close()
+        self._ds = None
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _n_complete(t: np.ndarray) -> int:
+    """Snapshots 0..n-1 are complete: the leading run of finite times."""
+    bad = ~np.isfinite(t)
+    return int(np.argmax(bad)) if bad.any() else int(t.size)
+
+
+def _section_from(ds) -> Section:
+    fbm0 = _arr(ds["fbm_initial"]).astype(np.float64)
+    meta = json.loads(getattr(ds, "section_meta_json", "{}") or "{}")
+    return Section(fbm=fbm0, spacing_mm=float(ds.spacing_mm), y0_mm=float(ds.y0_mm), z0_mm=float(ds.z0_mm),
+                   meta=meta)
+
+
+def _arr(v) -> np.ndarray:
+    a = v[...]
+    if np.ma.isMaskedArray(a):
+        a = a.filled(np.nan) if a.dtype.kind == "f" else a.data
+    return np.asarray(a)
+
+
+class Result:
+    """Read access to a result file, as NumPy arrays. Only complete snapshots are visible.
+
+    Attributes:
+        path: the file. times: (nt,) snapshot times (day). y_mm (ny,), z_mm (nz,): model-frame coordinates.
+        mask: (ny, nz) bool. attrs: global attributes (``*_json`` and ``provenance`` decoded).
+        members: per-member parameters ``{name: (K,) array}``. n_members: K.
+        field_names, series_names: the schema's variables.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise BadInput(f"result file {str(self.path)!r} does not exist; check the path")
+        try:
+            self._ds = netCDF4.Dataset(self.path, "r")
+            self._ds.set_auto_mask(False)
+        except OSError as e:
+            raise BadInput(f"{str(self.path)!r} is not a readable NetCDF4 file ({e})") from None
+        ds = self._ds
+        if "field_names" not in ds.ncattrs():
+            self.close()
+            raise BadInput(f"{str(self.path)!r} is not a taichi-bone result file (no field_names attribute)")
+        t = _arr(ds["time_day"]).astype(np.float64)
+        self.n_times = _n_complete(t)
+        self.times = t[: self.n_times]
+        self.y_mm, self.z_mm = _arr(ds["y_mm"]), _arr(ds["z_mm"])
+        self.mask = _arr(ds["mask"]).astype(bool)
+        self.n_members = len(ds.dimensions["member"])
+        self.field_names = ds.field_names.split()
+        self.series_names = ds.series_names.split()
+        self.members = {ds[v].parameter_name: _arr(ds[v]) for v in ds.variables if v.startswith("param_")}
+        self.attrs = {}
+        for k in ds.ncattrs():
+            val = ds.getncattr(k)
+            if isinstance(val, str) and (k.endswith("_json") or k == "provenance"):
+                try:
+                    val = json.loads(val) if val else None
+                except json.JSONDecodeError:
+                    pass
+            self.attrs[k] = val
+
+    def units(self, name: str) -> str:
+        return self._ds[name].units
+
+    def section(self) -> Section:
+        """The initial section (grid, spacing, origin, meta) the run started from."""
+        return _section_from(self._ds)
+
+    def _check(self, name: str, kind: list[str]) -> None:
+        if name not in kind:
+            raise BadInput(f"{name!r} is not in {self.path.name}; available: {', '.join(kind)}")
+
+    def field(self, name: str, time_index: int | slice | None = None, member: int | None = None) -> np.ndarray:
+        """A snapshot grid variable.
+
+        Returns:
+            ``(K, nt, ny, nz)`` by default; the member and/or time axis is dropped when an int is given.
+            NaN outside the section and where the field was not written.
+        """
+        self._check(name, self.field_names)
+        v = self._ds[name]
+        m = slice(None) if member is None else member
+        if isinstance(time_index, (int, np.integer)):
+            i = range(self.n_times)[time_index]  # IndexError past the complete snapshots
+            return np.asarray(v[m, i, :, :], dtype=np.float64)
+        a = np.asarray(v[m, 0:self.n_times, :, :], dtype=np.float64)
+        if time_index is None:
+            return a
+        return a[time_index] if member is not None else a[:, time_index]
+
+    def has_data(self, name: str) -> bool:
+        """True when the field or series holds a finite value in the first complete snapshot."""
+        if self.n_times == 0 or (name not in self.field_names and name not in self.series_names):
+            return False
+        if name in self.field_names:
+            return bool(np.isfinite(self.field(name, 0)).any())
+        return bool(np.isfinite(self.series(name)[:, 0]).any())
+
+    def series(self, name: str, member: int | None = None) -> np.ndarray:
+        """A snapshot series: ``(K, nt)``, or ``(nt,)`` for one member."""
+        self._check(name, self.series_names)
+        a = _arr(self._ds[name])[:, : self.n_times].astype(np.float64)
+        return a if member is None else a[member]
+
+    def last_state(self, as_nodes: bool = False) -> dict:
+        """Everything about the last complete snapshot, for a restart.
+
+        Args:
+            as_nodes: give fields as (K, n) node arrays (row-major over the mask, as ``Section.nodes()``)
+                instead of (K, ny, nz) grids.
+
+        Returns:
+            ``{"time_day": float, "index": int, "fields": {name: array}, "series": {name: (K,)}}``; fields
+            that hold no data are left out.
+        """
+        if self.n_times == 0:
+            raise BadInput(f"{self.path.name} holds no complete snapshot; start the run afresh")
+        i = self.n_times - 1
+        fields = {}
+        for name in self.field_names:
+            g = self.field(name, i)
+            if np.isfinite(g).any():
+                fields[name] = g[:, self.mask] if as_nodes else g
+        series = {name: self.series(name)[:, i] for name in self.series_names}
+        return {"time_day": float(self.times[i]), "index": i, "fields": fields, "series": series}
+
+    def close(self) -> None:
+        if getattr(self, "_ds", None) is not None and self._ds.isopen():
+            self._ds.close()
+        self._ds = None
+
+    def __enter__(self) -> Result:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_result(path) -> Result:
+    """Open a result file for reading (see :class:`Result`)."""
+    return Result(path)

@@ -1,0 +1,195 @@
+"""Result files: schema, interruption safety and resume (taichi_bone.results)."""
+import csv
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from taichi_bone import results
+from taichi_bone.errors import BadInput
+from taichi_bone.section import Section
+
+xr = pytest.importorskip("xarray")
+
+
+def disk_section(radius=5, spacing=0.8) -> Section:
+    n = 2 * radius + 3
+    i, j = np.mgrid[0:n, 0:n] - (n - 1) / 2
+    r = np.hypot(i, j)
+    fbm = np.where(r <= radius, np.clip(0.2 + 0.15 * r, 0, 0.95), np.nan)
+    c = -(n - 1) / 2 * spacing
+    return Section(fbm=fbm, spacing_mm=spacing, y0_mm=c, z0_mm=c, meta={"kind": "test disk"})
+
+
+def snapshot(sec, k, t):
+    fbm, y, _ = sec.nodes()
+    n = fbm.size
+    base = np.tile(fbm, (k, 1)) * (1 - 1e-4 * t) - 1e-3 * np.arange(k)[:, None]
+    fields = {"fbm": base, "OCa_pM": np.full((k, n), 1e-4 + t * 1e-7), "mu": -0.5 * np.ones((k, n)),
+              "eps_xx": np.tile(1e-4 * (y - 0.3), (k, 1)), "chi_per_day": np.full((k, n), 1.4e-4)}
+    series = {"bone_area_mm2": base.sum(axis=1) * sec.area_element_mm2, "load_factor": 1.0,
+              "PTH_pM": np.array([2.907, 2.954][:k]), "y_nc_mm": 0.1 * np.ones(k)}
+    return fields, series
+
+
+def read_csv(path):
+    with open(results.csv_path_for(path), encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+ATTRS = {"preset": "paper", "preset_note": "s_f = 100", "config_toml": "[run]\npreset = \"paper\"\n",
+         "scenario_json": {"name": "osteoporosis"}, "provenance": {"version": "0.1.0"}, "arch": "cpu",
+         "precision": "f64"}
+
+
+def write_run(path, sec, times, k=2, close=True):
+    w = results.ResultWriter(path, sec, members={"PTH_pM": np.array([2.907, 2.954][:k]),
+                                                 "dt_mech_day": np.full(k, 730.0)}, attrs=ATTRS)
+    for t in times:
+        w.append(t, *snapshot(sec, k, t))
+    if close:
+        w.close()
+    return w
+
+
+def test_three_intervals_open_with_xarray(tmp_path):
+    sec = disk_section()
+    path = tmp_path / "results.nc"
+    write_run(path, sec, [0.0, 730.0, 1460.0])
+    with xr.open_dataset(path) as ds:
+        assert dict(ds.sizes) == {"member": 2, "time": 3, "y": sec.shape[0], "z": sec.shape[1]}
+        for name in results.FIELDS:
+            assert ds[name].dims == ("member", "time", "y", "z")
+            assert ds[name].dtype == np.float64
+            assert ds[name].attrs["units"] == results.FIELDS[name][0] and ds[name].attrs["long_name"]
+        for name in results.SERIES:
+            assert ds[name].dims == ("member", "time") and ds[name].attrs["units"] == results.SERIES[name][0]
+        assert ds["fbm"].attrs["units"] == "1" and ds["OCa_pM"].attrs["units"] == "pM"
+        assert ds["chi_per_day"].attrs["units"] == "1/day" and ds["bone_area_mm2"].attrs["units"] == "mm2"
+        np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0, 1460.0])
+        assert ds["time_day"].attrs["units"] == "day"
+        assert "time_day" in ds.coords and "y_mm" in ds.coords and "z_mm" in ds.coords
+        assert ds["mask"].dtype == np.int8 and ds["mask"].dims == ("y", "z")
+        assert int(ds["mask"].sum()) == int(sec.mask.sum())
+        np.testing.assert_allclose(ds["y_mm"].values, sec.coordinates_mm()[0][:, 0])
+        np.testing.assert_array_equal(ds["param_PTH_pM"].values, [2.907, 2.954])
+        assert ds["param_PTH_pM"].attrs["units"] == "pM"
+        assert ds.attrs["Conventions"] == "CF-1.8" and ds.attrs["preset"] == "paper"
+        assert "osteoporosis" in ds.attrs["scenario_json"]
+        fbm = ds["fbm"].values
+        assert np.isnan(fbm[:, :, ~sec.mask]).all() and np.isfinite(fbm[:, :, sec.mask]).all()
+        expected = sec.scatter(snapshot(sec, 2, 730.0)[0]["fbm"][1])
+        np.testing.assert_array_equal(fbm[1, 1], expected)
+        assert np.isnan(ds["psi_tissue_GPa"].values).all()  # never written: NaN fill
+    with results.open_result(path) as r:
+        np.testing.assert_array_equal(r.times, [0.0, 730.0, 1460.0])
+        assert r.field("fbm").shape == (2, 3) + sec.shape
+        assert r.field("fbm", -1, member=0).shape == sec.shape
+        assert r.series("bone_area_mm2").shape == (2, 3)
+        assert r.attrs["provenance"] == {"version": "0.1.0"}
+        assert r.members["PTH_pM"].tolist() == [2.907, 2.954]
+        assert r.has_data("fbm") and not r.has_data("psi_micro_GPa")
+        s = r.section()
+        np.testing.assert_array_equal(s.fbm, sec.fbm)
+        assert s.spacing_mm == sec.spacing_mm and s.meta == sec.meta
+    rows = read_csv(path)
+    assert len(rows) == 6 and rows[0]["time_day"] == "0.0" and rows[1]["member"] == "1"
+    assert float(rows[5]["PTH_pM"]) == 2.954 and rows[0]["eps1"] == ""
+
+
+def test_interrupted_run_is_readable_from_another_handle(tmp_path):
+    sec = disk_section()
+    path = tmp_path / "run.nc"
+    w = write_run(path, sec, [0.0, 730.0], close=False)
+    try:
+        with xr.open_dataset(path) as ds:  # the writer still holds the file open
+            assert ds.sizes["time"] == 2
+            np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
+        with results.open_result(path) as r:
+            assert r.n_times == 2 and np.isfinite(r.field("fbm", 1)[:, sec.mask]).all()
+    finally:
+        w.close()
+
+
+def test_killed_process_leaves_a_readable_file(tmp_path):
+    """A process that dies without closing (os._exit) keeps the synced intervals."""
+    path = tmp_path / "killed.nc"
+    code = textwrap.dedent(f"""
+        import os, sys
+        sys.path.insert(0, {str(tmp_path)!r})
+        import numpy as np
+        from taichi_bone import results
+        from test_results_helper import disk_section, snapshot
+        sec = disk_section()
+        w = results.ResultWriter({str(path)!r}, sec, n_members=1)
+        for t in (0.0, 730.0):
+            w.append(t, *snapshot(sec, 1, t))
+        os._exit(0)
+    """)
+    helper = tmp_path / "test_results_helper.py"
+    with open(__file__, encoding="utf-8") as f:
+        src = f.read()
+    helper.write_text(src[: src.index("ATTRS =")], encoding="utf-8")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    with xr.open_dataset(path) as ds:
+        np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
+        assert np.isfinite(ds["fbm"].values[0, 1][disk_section().mask]).all()
+    rows = read_csv(path)
+    assert [r["time_day"] for r in rows] == ["0.0", "730.0"]
+
+
+def test_resume_continues_after_the_last_interval(tmp_path):
+    sec = disk_section()
+    path = tmp_path / "results.nc"
+    write_run(path, sec, [0.0, 730.0])
+    with results.open_result(path) as r:
+        state = r.last_state(as_nodes=True)
+    assert state["time_day"] == 730.0 and state["index"] == 1
+    np.testing.assert_array_equal(state["fields"]["fbm"], snapshot(sec, 2, 730.0)[0]["fbm"])
+    assert "psi_micro_GPa" not in state["fields"]
+    np.testing.assert_array_equal(state["series"]["PTH_pM"], [2.907, 2.954])
+    with results.ResultWriter.resume(path) as w:
+        assert w.n_written == 2 and w.last_time_day == 730.0 and w.n_members == 2
+        with pytest.raises(BadInput, match="after the last"):
+            w.append(730.0, *snapshot(sec, 2, 730.0))
+        w.append(1460.0, *snapshot(sec, 2, 1460.0))
+    with results.open_result(path) as r:
+        np.testing.assert_array_equal(r.times, [0.0, 730.0, 1460.0])
+        np.testing.assert_array_equal(r.field("fbm", 2, member=1)[sec.mask], snapshot(sec, 2, 1460.0)[0]["fbm"][1])
+        assert r.attrs["preset"] == "paper"
+    rows = read_csv(path)
+    assert [r["time_day"] for r in rows] == ["0.0", "0.0", "730.0", "730.0", "1460.0", "1460.0"]
+
+
+def test_incomplete_trailing_record_is_ignored_and_overwritten(tmp_path):
+    import netCDF4
+    sec = disk_section()
+    path = tmp_path / "results.nc"
+    write_run(path, sec, [0.0, 730.0])
+    with netCDF4.Dataset(path, "a") as ds:  # simulate a crash after the fields, before time_day
+        ds["fbm"][:, 2, :, :] = 0.5
+        ds["psi_micro_GPa"][:, 2, :, :] = 7.0
+    with results.open_result(path) as r:
+        assert r.n_times == 2 and r.last_state()["time_day"] == 730.0
+    with results.ResultWriter.resume(path) as w:
+        assert w.n_written == 2
+        w.append(1000.0, *snapshot(sec, 2, 1000.0))
+    with results.open_result(path) as r:
+        assert r.times.tolist() == [0.0, 730.0, 1000.0]
+        np.testing.assert_array_equal(r.field("fbm", 2)[:, sec.mask], snapshot(sec, 2, 1000.0)[0]["fbm"])
+        assert np.isnan(r.field("psi_micro_GPa", 2)).all()  # the stale partial record is cleared
+
+
+def test_bad_input(tmp_path):
+    sec = disk_section()
+    with results.ResultWriter(tmp_path / "r.nc", sec, n_members=2) as w:
+        with pytest.raises(BadInput, match="unknown field 'fbn'"):
+            w.append(0.0, {"fbn": np.zeros((2, 3))})
+        with pytest.raises(BadInput, match="shape"):
+            w.append(0.0, {"fbm": np.zeros((2, 3))})
+    with pytest.raises(BadInput, match="does not exist"):
+        results.open_result(tmp_path / "missing.nc")
+    with pytest.raises(BadInput, match="different lengths"):
+        results.ResultWriter(tmp_path / "q.nc", sec, members={"a": [1, 2], "b": [1, 2, 3]})
