@@ -25,6 +25,7 @@ This module depends only on NumPy, netCDF4 and :mod:`taichi_bone.section` (the b
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime as _dt
 import json
@@ -32,7 +33,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 # Readers (the viewer, a second process) must be able to open a file that a running simulation holds open.
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")
@@ -43,7 +44,7 @@ import numpy as np
 from .errors import BadInput
 from .section import Section
 
-__all__ = ["FIELDS", "SERIES", "Result", "ResultWriter", "csv_path_for", "guess_units", "open_result"]
+__all__ = ["FIELDS", "SERIES", "LastState", "Result", "ResultWriter", "csv_path_for", "guess_units", "open_result"]
 
 #: Snapshot grid variables: name -> (units, long_name).
 FIELDS: dict[str, tuple[str, str]] = {
@@ -87,9 +88,8 @@ def guess_units(name: str) -> str:
 
 
 def csv_path_for(path) -> Path:
-    """The series CSV that goes with a result file: ``results.nc`` -> ``results_series.csv``."""
-    p = Path(path)
-    return p.with_name(p.stem + "_series.csv")
+    """The series CSV that goes with a result file: ``series.csv`` in the same folder (one run per folder)."""
+    return Path(path).with_name("series.csv")
 
 
 def _fsync(path: Path) -> None:
@@ -337,6 +337,34 @@ class ResultWriter:
     def _csv_row(t, m, values: dict) -> list:
         return [repr(float(t)), m, *(repr(float(v)) if np.isfinite(v) else "" for v in values.values())]
 
+    def set_static(self, grids: Mapping[str, Any], units: Mapping[str, str] | None = None) -> None:
+        """Store time-independent grids (e.g. ``fbm0``, ``psi0_micro_GPa``) as ``static_<name>`` variables.
+
+        Args:
+            grids: ``{name: (ny, nz) grid, (n,) node values, (K, ny, nz) or (K, n)}``; a 2-D (ny, nz) or 1-D
+                input is stored on ``(y, z)``, a per-member input on ``(member, y, z)``.
+            units: units per name (default: from the name's suffix, :func:`guess_units`).
+        """
+        ds, (ny, nz) = self._ds, self.section.shape
+        n = int(self.section.mask.sum())
+        for name, a in grids.items():
+            a = np.asarray(a, dtype=np.float64)
+            if a.shape == (ny, nz) or a.shape == (n,):
+                g = a if a.shape == (ny, nz) else self.section.scatter(a)
+                dims = ("y", "z")
+            else:
+                g, dims = self._grid(name, a), ("member", "y", "z")
+            var = f"static_{name}"
+            if var not in ds.variables:
+                v = ds.createVariable(var, "f8", dims, fill_value=np.nan, zlib=True, complevel=4)
+                v.units = (units or {}).get(name, guess_units(name))
+                v.long_name, v.coordinates, v.static_name = f"time-independent field {name}", "y_mm z_mm", name
+            elif ds[var].dimensions != dims:
+                raise BadInput(f"static field {name!r} was stored on {ds[var].dimensions}, now given on {dims}")
+            ds[var][...] = g
+        ds.sync()
+        _fsync(self.path)
+
     def set_attrs(self, **attrs) -> None:
         """Add or change global attributes (e.g. a final status) and sync."""
         self._ds.setncatts({k: _attr_value(v) for k, v in attrs.items()})
@@ -391,38 +419,60 @@ def _arr(v) -> np.ndarray:
     return np.asarray(a)
 
 
+class LastState(NamedTuple):
+    """The last complete snapshot of a result file."""
+
+    time_day: float
+    fields: dict
+
+
 class Result:
     """Read access to a result file, as NumPy arrays. Only complete snapshots are visible.
+
+    The file is opened only for the duration of each read, so a :class:`Result` never blocks a writer
+    (resume in the same process, or the running simulation); :meth:`refresh` picks up snapshots written since.
 
     Attributes:
         path: the file. times: (nt,) snapshot times (day). y_mm (ny,), z_mm (nz,): model-frame coordinates.
         mask: (ny, nz) bool. attrs: global attributes (``*_json`` and ``provenance`` decoded).
         members: per-member parameters ``{name: (K,) array}``. n_members: K.
-        field_names, series_names: the schema's variables.
+        field_names, series_names, static_names: the stored variables.
     """
 
     def __init__(self, path):
         self.path = Path(path)
         if not self.path.is_file():
             raise BadInput(f"result file {str(self.path)!r} does not exist; check the path")
+        with self._dataset() as ds:
+            if "field_names" not in ds.ncattrs():
+                raise BadInput(f"{str(self.path)!r} is not a taichi-bone result file (no field_names attribute)")
+            self.y_mm, self.z_mm = _arr(ds["y_mm"]), _arr(ds["z_mm"])
+            self.mask = _arr(ds["mask"]).astype(bool)
+            self.n_members = len(ds.dimensions["member"])
+            self.field_names = ds.field_names.split()
+            self.series_names = ds.series_names.split()
+            self.members = {ds[v].parameter_name: _arr(ds[v]) for v in ds.variables if v.startswith("param_")}
+            self._section = _section_from(ds)
+            self._read_changing(ds)
+
+    @contextlib.contextmanager
+    def _dataset(self):
         try:
-            self._ds = netCDF4.Dataset(self.path, "r")
-            self._ds.set_auto_mask(False)
+            ds = netCDF4.Dataset(self.path, "r")
         except OSError as e:
             raise BadInput(f"{str(self.path)!r} is not a readable NetCDF4 file ({e})") from None
-        ds = self._ds
-        if "field_names" not in ds.ncattrs():
-            self.close()
-            raise BadInput(f"{str(self.path)!r} is not a taichi-bone result file (no field_names attribute)")
+        try:
+            ds.set_auto_mask(False)
+            yield ds
+        finally:
+            ds.close()
+
+    def _read_changing(self, ds) -> None:
         t = _arr(ds["time_day"]).astype(np.float64)
         self.n_times = _n_complete(t)
         self.times = t[: self.n_times]
-        self.y_mm, self.z_mm = _arr(ds["y_mm"]), _arr(ds["z_mm"])
-        self.mask = _arr(ds["mask"]).astype(bool)
-        self.n_members = len(ds.dimensions["member"])
-        self.field_names = ds.field_names.split()
-        self.series_names = ds.series_names.split()
-        self.members = {ds[v].parameter_name: _arr(ds[v]) for v in ds.variables if v.startswith("param_")}
+        self.static_names = ["fbm_initial"] + [ds[v].static_name for v in ds.variables if v.startswith("static_")]
+        self._units = {v: getattr(ds[v], "units", "") for v in ds.variables}
         self.attrs = {}
         for k in ds.ncattrs():
             val = ds.getncattr(k)
@@ -433,12 +483,25 @@ class Result:
                     pass
             self.attrs[k] = val
 
+    def refresh(self) -> int:
+        """Re-read the snapshot count (a run may still be writing); returns the number of snapshots."""
+        with self._dataset() as ds:
+            self._read_changing(ds)
+        return self.n_times
+
+    def static(self, name: str) -> np.ndarray:
+        """A time-independent grid: (ny, nz) or (K, ny, nz)."""
+        self._check(name, self.static_names)
+        with self._dataset() as ds:
+            return _arr(ds[name if name == "fbm_initial" else f"static_{name}"]).astype(np.float64)
+
     def units(self, name: str) -> str:
-        return self._ds[name].units
+        """The ``units`` attribute of a variable (``static_`` names without the prefix work too)."""
+        return self._units.get(name, self._units.get(f"static_{name}", ""))
 
     def section(self) -> Section:
         """The initial section (grid, spacing, origin, meta) the run started from."""
-        return _section_from(self._ds)
+        return self._section
 
     def _check(self, name: str, kind: list[str]) -> None:
         if name not in kind:
@@ -452,12 +515,13 @@ class Result:
             NaN outside the section and where the field was not written.
         """
         self._check(name, self.field_names)
-        v = self._ds[name]
         m = slice(None) if member is None else member
-        if isinstance(time_index, (int, np.integer)):
-            i = range(self.n_times)[time_index]  # IndexError past the complete snapshots
-            return np.asarray(v[m, i, :, :], dtype=np.float64)
-        a = np.asarray(v[m, 0:self.n_times, :, :], dtype=np.float64)
+        with self._dataset() as ds:
+            v = ds[name]
+            if isinstance(time_index, (int, np.integer)):
+                i = range(self.n_times)[time_index]  # IndexError past the complete snapshots
+                return np.asarray(v[m, i, :, :], dtype=np.float64)
+            a = np.asarray(v[m, 0:self.n_times, :, :], dtype=np.float64)
         if time_index is None:
             return a
         return a[time_index] if member is not None else a[:, time_index]
@@ -473,19 +537,20 @@ class Result:
     def series(self, name: str, member: int | None = None) -> np.ndarray:
         """A snapshot series: ``(K, nt)``, or ``(nt,)`` for one member."""
         self._check(name, self.series_names)
-        a = _arr(self._ds[name])[:, : self.n_times].astype(np.float64)
+        with self._dataset() as ds:
+            a = np.asarray(ds[name][:, 0:self.n_times], dtype=np.float64)
         return a if member is None else a[member]
 
-    def last_state(self, as_nodes: bool = False) -> dict:
-        """Everything about the last complete snapshot, for a restart.
+    def last_state(self, as_nodes: bool = False) -> LastState:
+        """The last complete snapshot, for a restart: ``time_day, fields = result.last_state()``.
 
         Args:
             as_nodes: give fields as (K, n) node arrays (row-major over the mask, as ``Section.nodes()``)
                 instead of (K, ny, nz) grids.
 
         Returns:
-            ``{"time_day": float, "index": int, "fields": {name: array}, "series": {name: (K,)}}``; fields
-            that hold no data are left out.
+            :class:`LastState` ``(time_day, fields)``; fields that hold no data are left out. The series of
+            that snapshot are ``result.series(name)[:, -1]``.
         """
         if self.n_times == 0:
             raise BadInput(f"{self.path.name} holds no complete snapshot; start the run afresh")
@@ -495,13 +560,10 @@ class Result:
             g = self.field(name, i)
             if np.isfinite(g).any():
                 fields[name] = g[:, self.mask] if as_nodes else g
-        series = {name: self.series(name)[:, i] for name in self.series_names}
-        return {"time_day": float(self.times[i]), "index": i, "fields": fields, "series": series}
+        return LastState(float(self.times[i]), fields)
 
     def close(self) -> None:
-        if getattr(self, "_ds", None) is not None and self._ds.isopen():
-            self._ds.close()
-        self._ds = None
+        """Nothing to release (the file is open only during reads); kept for the context-manager protocol."""
 
     def __enter__(self) -> Result:
         return self

@@ -107,8 +107,10 @@ def test_interrupted_run_is_readable_from_another_handle(tmp_path):
         with xr.open_dataset(path) as ds:  # the writer still holds the file open
             assert ds.sizes["time"] == 2
             np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
-        with results.open_result(path) as r:
-            assert r.n_times == 2 and np.isfinite(r.field("fbm", 1)[:, sec.mask]).all()
+        r = results.open_result(path)
+        assert r.n_times == 2 and np.isfinite(r.field("fbm", 1)[:, sec.mask]).all()
+        w.append(1460.0, *snapshot(sec, 2, 1460.0))  # a reader never blocks the writer
+        assert r.refresh() == 3 and r.times[-1] == 1460.0
     finally:
         w.close()
 
@@ -145,11 +147,15 @@ def test_resume_continues_after_the_last_interval(tmp_path):
     path = tmp_path / "results.nc"
     write_run(path, sec, [0.0, 730.0])
     with results.open_result(path) as r:
-        state = r.last_state(as_nodes=True)
-    assert state["time_day"] == 730.0 and state["index"] == 1
-    np.testing.assert_array_equal(state["fields"]["fbm"], snapshot(sec, 2, 730.0)[0]["fbm"])
-    assert "psi_micro_GPa" not in state["fields"]
-    np.testing.assert_array_equal(state["series"]["PTH_pM"], [2.907, 2.954])
+        t_last, fields = r.last_state(as_nodes=True)
+        grids = r.last_state().fields
+        last_pth = r.series("PTH_pM")[:, -1]
+    assert t_last == 730.0
+    np.testing.assert_array_equal(fields["fbm"], snapshot(sec, 2, 730.0)[0]["fbm"])
+    assert grids["fbm"].shape == (2,) + sec.shape
+    assert "psi_micro_GPa" not in fields
+    np.testing.assert_array_equal(last_pth, [2.907, 2.954])
+    reader = results.open_result(path)  # still referenced while the same process resumes the file
     with results.ResultWriter.resume(path) as w:
         assert w.n_written == 2 and w.last_time_day == 730.0 and w.n_members == 2
         with pytest.raises(BadInput, match="after the last"):
@@ -159,6 +165,7 @@ def test_resume_continues_after_the_last_interval(tmp_path):
         np.testing.assert_array_equal(r.times, [0.0, 730.0, 1460.0])
         np.testing.assert_array_equal(r.field("fbm", 2, member=1)[sec.mask], snapshot(sec, 2, 1460.0)[0]["fbm"][1])
         assert r.attrs["preset"] == "paper"
+    assert reader.refresh() == 3
     rows = read_csv(path)
     assert [r["time_day"] for r in rows] == ["0.0", "0.0", "730.0", "730.0", "1460.0", "1460.0"]
 
@@ -172,7 +179,7 @@ def test_incomplete_trailing_record_is_ignored_and_overwritten(tmp_path):
         ds["fbm"][:, 2, :, :] = 0.5
         ds["psi_micro_GPa"][:, 2, :, :] = 7.0
     with results.open_result(path) as r:
-        assert r.n_times == 2 and r.last_state()["time_day"] == 730.0
+        assert r.n_times == 2 and r.last_state().time_day == 730.0
     with results.ResultWriter.resume(path) as w:
         assert w.n_written == 2
         w.append(1000.0, *snapshot(sec, 2, 1000.0))
@@ -180,6 +187,21 @@ def test_incomplete_trailing_record_is_ignored_and_overwritten(tmp_path):
         assert r.times.tolist() == [0.0, 730.0, 1000.0]
         np.testing.assert_array_equal(r.field("fbm", 2)[:, sec.mask], snapshot(sec, 2, 1000.0)[0]["fbm"])
         assert np.isnan(r.field("psi_micro_GPa", 2)).all()  # the stale partial record is cleared
+
+
+def test_static_fields(tmp_path):
+    sec = disk_section()
+    with results.ResultWriter(tmp_path / "r.nc", sec, n_members=2) as w:
+        fbm0 = sec.nodes()[0]
+        w.set_static({"fbm0": sec.scatter(fbm0), "psi0_micro_GPa": np.tile(fbm0 * 1e-6, (2, 1))})
+        w.append(0.0, {"fbm": np.tile(fbm0, (2, 1))})
+    with xr.open_dataset(tmp_path / "r.nc") as ds:
+        assert ds["static_psi0_micro_GPa"].dims == ("member", "y", "z")
+        assert ds["static_psi0_micro_GPa"].attrs["units"] == "GPa"
+    with results.open_result(tmp_path / "r.nc") as r:
+        assert set(r.static_names) == {"fbm_initial", "fbm0", "psi0_micro_GPa"}
+        np.testing.assert_array_equal(r.static("fbm0"), sec.fbm)
+        np.testing.assert_array_equal(r.static("psi0_micro_GPa")[1][sec.mask], fbm0 * 1e-6)
 
 
 def test_bad_input(tmp_path):
