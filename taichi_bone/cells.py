@@ -1,0 +1,431 @@
+"""Bone cell population model with geometric feedback, in NumPy float64 (the kernels' "NumPy twin").
+
+Paper §2.2-2.4 (eqs. fbm, turnover, dOCpdt-dOBadt, mech-stimulus, kappa_eq, proliferation_eq), App. A
+(signalling at quasi-steady state) and App. B (recalibration); MODEL_SPEC §2-§6.
+
+State layout everywhere: ``(..., 5) = [OCp, OCa, OBp, OBa, fbm]`` (cells in pM, fbm a fraction).
+
+Equations, each in one place below:
+
+* signalling (MODEL_SPEC §2): :func:`signalling` -- TGFβ with δ, OPG with γ, RANKL with β_mech in the
+  numerator only;
+* cell ODEs (§3) and the fbm equation with the factor s_f (§4): :func:`production_destruction`
+  (split into production P ≥ 0 and destruction D ≥ 0 per variable, as the Patankar schemes need);
+* turnover χ = min(kres OCa, kform OBa), reported without s_f (§4): :func:`turnover_rate`;
+* closed-form calibrated progenitors OCu(fbm), OBu(fbm) and the steady state (§5.3):
+  :func:`closed_form_steady_state`;
+* Appendix B factors β, γ, δ from their definition (§6): :func:`recalibration_factors`.
+
+All functions that the kernels mirror take a packed parameter vector ``prm`` of shape ``(P,)`` or
+``(..., P)`` (one row per ensemble member) built by :func:`pack_parameters`; the index constants
+``I_*`` name its entries.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.optimize import brentq
+
+from . import units
+from .errors import BadInput
+from .params import BoneParams, CellParams, ModelParams
+from .stimulus import P_OBp_mech, beta_RANKL_mech
+from .turnover import chi_dome, dome_coefficients
+
+STATE_NAMES = ("OCp", "OCa", "OBp", "OBa", "fbm")
+N_STATE = 5
+OCP, OCA, OBP, OBA, FBM = range(N_STATE)
+
+# --------------------------------------------------------------------------------------------------
+# Packed parameter vector: everything the kernels need, one float64 row per ensemble member.
+# --------------------------------------------------------------------------------------------------
+PACK_FIELDS = (
+    # CellParams (MODEL_SPEC §13), in pM and 1/day
+    "D_OCu", "D_OCp", "D_OBu", "D_OBp", "P_OBp", "A_OCa", "A_OBa",
+    "k_OCa_TGFb", "k_OBu_TGFb", "k_OBp_TGFb", "k_act_PTH", "k_rep_PTH",
+    "k_OCp_RANKL", "k_OCu_RANKL", "k_OCu_MCSF", "MCSF", "N_RANK", "N_RANKL",
+    "k_OPG_RANKL", "k_RANK_RANKL", "D_OPG", "beta_OPG", "OPG_sat", "P_OPG",
+    "D_RANKL", "beta_RANKL", "D_TGFb", "n_TGFb", "P_TGFb_ext",
+    # bone: converted rates [1/(pM day)], s_f, App. B factors, dome
+    "kres", "kform", "s_f", "beta", "gamma", "delta",
+    "dome_code", "dome_A", "dome_a", "dome_b", "dome_chi_max", "dome_q", "dome_f_peak",
+    # conditions of this member
+    "PTH", "PTH_normal", "kappa", "lambda",
+    # numerics
+    "floor",
+)
+PACK_INDEX = {name: i for i, name in enumerate(PACK_FIELDS)}
+N_PARAMS = len(PACK_FIELDS)
+
+(I_D_OCU, I_D_OCP, I_D_OBU, I_D_OBP, I_P_OBP, I_A_OCA, I_A_OBA,
+ I_K_OCA_TGFB, I_K_OBU_TGFB, I_K_OBP_TGFB, I_K_ACT_PTH, I_K_REP_PTH,
+ I_K_OCP_RANKL, I_K_OCU_RANKL, I_K_OCU_MCSF, I_MCSF, I_N_RANK, I_N_RANKL,
+ I_K_OPG_RANKL, I_K_RANK_RANKL, I_D_OPG, I_BETA_OPG, I_OPG_SAT, I_P_OPG,
+ I_D_RANKL, I_BETA_RANKL, I_D_TGFB, I_N_TGFB, I_P_TGFB_EXT,
+ I_KRES, I_KFORM, I_SF, I_BETA, I_GAMMA, I_DELTA,
+ I_DOME_CODE, I_DOME_A, I_DOME_AEXP, I_DOME_BEXP, I_DOME_CHI_MAX, I_DOME_Q, I_DOME_F_PEAK,
+ I_PTH, I_PTH_NORMAL, I_KAPPA, I_LAMBDA,
+ I_FLOOR) = range(N_PARAMS)
+
+_CELL_FIELD_OF = {
+    "D_OCu": "D_OCu_per_day", "D_OCp": "D_OCp_per_day", "D_OBu": "D_OBu_per_day", "D_OBp": "D_OBp_per_day",
+    "P_OBp": "P_OBp_per_day", "A_OCa": "A_OCa_per_day", "A_OBa": "A_OBa_per_day",
+    "k_OCa_TGFb": "k_OCa_TGFb_pM", "k_OBu_TGFb": "k_OBu_TGFb_pM", "k_OBp_TGFb": "k_OBp_TGFb_pM",
+    "k_act_PTH": "k_OB_act_PTH_pM", "k_rep_PTH": "k_OB_rep_PTH_pM", "k_OCp_RANKL": "k_OCp_RANKL_pM",
+    "k_OCu_RANKL": "k_OCu_RANKL_pM", "k_OCu_MCSF": "k_OCu_MCSF_pM", "MCSF": "MCSF_pM", "N_RANK": "N_OCp_RANK",
+    "N_RANKL": "N_OBp_RANKL", "k_OPG_RANKL": "k_OPG_RANKL_per_pM", "k_RANK_RANKL": "k_RANK_RANKL_per_pM",
+    "D_OPG": "D_OPG_per_day", "beta_OPG": "beta_OBa_OPG_per_day", "OPG_sat": "OPG_sat_pM",
+    "P_OPG": "P_OPG_pM_per_day", "D_RANKL": "D_RANKL_per_day", "beta_RANKL": "beta_OBp_RANKL_per_day",
+    "D_TGFb": "D_TGFb_per_day", "n_TGFb": "n_TGFb_bone_pM", "P_TGFb_ext": "P_TGFb_ext_pM_per_day",
+}
+
+
+def pi_act(x):
+    """Activator function π_act(x) = x/(1+x) (MODEL_SPEC §1)."""
+    return x / (1.0 + x)
+
+
+def pi_rep(x):
+    """Repressor function π_rep(x) = 1/(1+x) (MODEL_SPEC §1)."""
+    return 1.0 / (1.0 + x)
+
+
+def converted_rates(bone: BoneParams) -> tuple[float, float]:
+    """kres and kform in 1/(pM·day) from µm³/(cell·day) (MODEL_SPEC §0 item 1, §4)."""
+    return (units.per_cell_rate_to_per_pM_day(bone.kres_um3_per_day),
+            units.per_cell_rate_to_per_pM_day(bone.kform_um3_per_day))
+
+
+# --------------------------------------------------------------------------------------------------
+# Appendix B: the old (Buenzli 2012) steady state and the factors β, γ, δ (MODEL_SPEC §6)
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RecalibrationFactors:
+    """Appendix B factors and the reference ("old model") steady state they come from (MODEL_SPEC §6).
+
+    Attributes:
+        beta: OCa_new/OCa_old at f_cal; gamma: OBa_new/OBa_old; delta: β·kres_new/kres_old (= χ_new/χ_old).
+        OCa_old_pM, OBp_old_pM, OBa_old_pM, TGFb_old_pM: old steady state [pM].
+        chi_cal_per_day: χ_BV(f_cal) of the new model [1/day].
+    """
+
+    beta: float
+    gamma: float
+    delta: float
+    OCa_old_pM: float
+    OBp_old_pM: float
+    OBa_old_pM: float
+    TGFb_old_pM: float
+    chi_cal_per_day: float
+
+
+def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -> dict:
+    """Steady state of the reference ("old") model of MODEL_SPEC §6 [E: Buenzli 2012, reconstructed; A].
+
+    Same ODEs and parameters as §2-3 but OCp fixed at ``OCp_old`` (so RANK = N·OCp_old), a constant OBu pool
+    ``OBu_old``, TGFβ = n·kres_old·OCa/D_TGFβ, OPG and RANKL without γ, no mechanics. The system reduces to one
+    equation in OCa (the OCa balance), solved by bracketing.
+
+    Returns:
+        dict with OCa, OBp, OBa, TGFb, RANKL, OPG [pM].
+    """
+    c = cells
+
+    def chain(OCa):
+        T = (c.P_TGFb_ext_pM_per_day + c.n_TGFb_bone_pM * bone.kres_old * OCa) / c.D_TGFb_per_day
+        rep_obp = pi_rep(T / c.k_OBp_TGFb_pM)
+        net = c.D_OBp_per_day * rep_obp - c.P_OBp_per_day
+        OBp = c.D_OBu_per_day * pi_act(T / c.k_OBu_TGFb_pM) * bone.OBu_old_pM / net
+        OBa = c.D_OBp_per_day * rep_obp * OBp / c.A_OBa_per_day
+        x = c.beta_OBa_OPG_per_day * OBa * pi_rep(PTH_pM / c.k_OB_rep_PTH_pM)
+        OPG = (c.P_OPG_pM_per_day + x) / (x / c.OPG_sat_pM + c.D_OPG_per_day)
+        RANK = c.N_OCp_RANK * bone.OCp_old_pM
+        bracket = c.D_RANKL_per_day + c.beta_OBp_RANKL_per_day / (c.N_OBp_RANKL * pi_act(PTH_pM / c.k_OB_act_PTH_pM))
+        RANKL = c.beta_OBp_RANKL_per_day * OBp / ((1.0 + c.k_RANK_RANKL_per_pM * RANK + c.k_OPG_RANKL_per_pM * OPG)
+                                                  * bracket)
+        res = (c.D_OCp_per_day * pi_act(RANKL / c.k_OCp_RANKL_pM) * bone.OCp_old_pM
+               - c.A_OCa_per_day * pi_act(T / c.k_OCa_TGFb_pM) * OCa)
+        return res, dict(OCa=OCa, OBp=OBp, OBa=OBa, TGFb=T, RANKL=RANKL, OPG=OPG)
+
+    # OCa balance: positive as OCa -> 0, negative at 1 pM (the OCp -> OCa flux is at most D_OCp·OCp_old)
+    lo, hi = 1e-300, 1.0
+    if not (chain(lo)[0] > 0.0 and chain(hi)[0] < 0.0):
+        raise BadInput("the old-model steady state of Appendix B has no root in OCa; check the CellParams "
+                       "(D_OBp·π_rep must exceed P_OBp) and BoneParams old-model values.")
+    OCa = brentq(lambda v: chain(v)[0], lo, hi, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500)
+    return chain(OCa)[1]
+
+
+def recalibration_factors(cells: CellParams, bone: BoneParams, PTH_normal_pM: float) -> RecalibrationFactors:
+    """β, γ, δ of Appendix B computed from their definition at f_cal (MODEL_SPEC §6).
+
+    ``OCa_new = χ(f_cal)/kres = β·OCa_old``, ``OBa_new = χ(f_cal)/kform = γ·OBa_old``,
+    ``δ = β·kres_new/kres_old``. Targets (beta dome, D_RANKL = 10): 0.208403, 2.485340, 5.917473e-3.
+    """
+    return _recalibration_cached(cells, bone, float(PTH_normal_pM))
+
+
+@lru_cache(maxsize=64)
+def _recalibration_cached(cells: CellParams, bone: BoneParams, PTH: float) -> RecalibrationFactors:
+    old = old_model_steady_state(cells, bone, PTH)
+    kres, kform = converted_rates(bone)
+    dome = dome_coefficients(bone)
+    chi_cal = float(chi_dome(bone.fbm_calibration, dome.code, dome.A_per_day, dome.a, dome.b,
+                             dome.chi_max_per_day, dome.q, dome.f_peak))
+    beta = chi_cal / kres / old["OCa"]
+    gamma = chi_cal / kform / old["OBa"]
+    delta = beta * kres / bone.kres_old
+    return RecalibrationFactors(beta, gamma, delta, old["OCa"], old["OBp"], old["OBa"], old["TGFb"], chi_cal)
+
+
+# --------------------------------------------------------------------------------------------------
+# Packing
+# --------------------------------------------------------------------------------------------------
+def pack_parameters(params: ModelParams, PTH_pM: float | None = None, kappa_pM_per_day: float | None = None,
+                    lambda_: float | None = None) -> np.ndarray:
+    """Flatten everything the cell kernels need into one float64 row (see :data:`PACK_FIELDS`).
+
+    Args:
+        params: the run's parameters.
+        PTH_pM: current systemic PTH [pM] (default: ``params.hormones.PTH_normal_pM``).
+        kappa_pM_per_day: κ of the RANKL coupling (default: the selected stimulus' κ, 0 for ``kind='none'``).
+        lambda_: λ of the proliferation coupling (default ``params.stimulus.lambda_``, 0 for ``kind='none'``).
+
+    Returns:
+        ``(P,)`` float64 with ``P = N_PARAMS``; ensembles stack K rows into ``(K, P)``.
+    """
+    if not isinstance(params, ModelParams):
+        raise BadInput(f"pack_parameters needs a ModelParams (got {type(params).__name__}); "
+                       "build one with taichi_bone.params.preset().")
+    c, b = params.cells, params.bone
+    none = params.stimulus.kind == "none"
+    PTH = params.hormones.PTH_normal_pM if PTH_pM is None else float(PTH_pM)
+    kappa = (0.0 if none else params.stimulus.kappa_pM_per_day) if kappa_pM_per_day is None else float(kappa_pM_per_day)
+    lam = (0.0 if none else params.stimulus.lambda_) if lambda_ is None else float(lambda_)
+    for name, v, lo in (("PTH_pM", PTH, 0.0), ("kappa_pM_per_day", kappa, 0.0), ("lambda_", lam, 0.0)):
+        if not (math.isfinite(v) and v >= lo) or (name == "PTH_pM" and v <= 0.0):
+            raise BadInput(f"{name} = {v!r} is invalid; give a finite value "
+                           f"{'> 0' if name == 'PTH_pM' else '>= 0'}.")
+    kres, kform = converted_rates(b)
+    rf = recalibration_factors(c, b, params.hormones.PTH_normal_pM)
+    dome = dome_coefficients(b)
+    row = np.zeros(N_PARAMS, dtype=np.float64)
+    for key, fname in _CELL_FIELD_OF.items():
+        row[PACK_INDEX[key]] = getattr(c, fname)
+    row[I_KRES], row[I_KFORM], row[I_SF] = kres, kform, b.s_f
+    row[I_BETA], row[I_GAMMA], row[I_DELTA] = rf.beta, rf.gamma, rf.delta
+    row[I_DOME_CODE], row[I_DOME_A], row[I_DOME_AEXP], row[I_DOME_BEXP] = dome.code, dome.A_per_day, dome.a, dome.b
+    row[I_DOME_CHI_MAX], row[I_DOME_Q], row[I_DOME_F_PEAK] = dome.chi_max_per_day, dome.q, dome.f_peak
+    row[I_PTH], row[I_PTH_NORMAL], row[I_KAPPA], row[I_LAMBDA] = PTH, params.hormones.PTH_normal_pM, kappa, lam
+    row[I_FLOOR] = params.numerics.positivity_floor
+    return row
+
+
+def check_packed(prm: np.ndarray) -> np.ndarray:
+    """Validate a packed parameter array ``(P,)`` or ``(K, P)``; returns it as C-contiguous float64 ``(K, P)``."""
+    a = np.ascontiguousarray(prm, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != N_PARAMS:
+        raise BadInput(f"packed parameters must have shape (K, {N_PARAMS}) (got {np.shape(prm)}); "
+                       "build rows with taichi_bone.cells.pack_parameters and stack them.")
+    if not np.all(np.isfinite(a)):
+        raise BadInput("packed parameters contain non-finite values; rebuild them with pack_parameters.")
+    return a
+
+
+# --------------------------------------------------------------------------------------------------
+# Model equations (twins of taichi_bone.kernels.cells)
+# --------------------------------------------------------------------------------------------------
+def chi_packed(fbm, prm) -> np.ndarray:
+    """χ_BV(fbm) [1/day] of the dome stored in ``prm`` (MODEL_SPEC §5)."""
+    p = np.asarray(prm)
+    return chi_dome(fbm, p[..., I_DOME_CODE], p[..., I_DOME_A], p[..., I_DOME_AEXP], p[..., I_DOME_BEXP],
+                    p[..., I_DOME_CHI_MAX], p[..., I_DOME_Q], p[..., I_DOME_F_PEAK])
+
+
+def _tgfb(OCa, p):
+    # MODEL_SPEC §2 / App. B: TGFβ = (P_ext + n·kres·OCa/δ)/D_TGFβ
+    return (p[..., I_P_TGFB_EXT] + p[..., I_N_TGFB] * p[..., I_KRES] * OCa / p[..., I_DELTA]) / p[..., I_D_TGFB]
+
+
+def _opg(OBa, PTH, p):
+    # MODEL_SPEC §2 / App. B, eq. (opg) with OBa/γ
+    x = p[..., I_BETA_OPG] * (OBa / p[..., I_GAMMA]) * pi_rep(PTH / p[..., I_K_REP_PTH])
+    return (p[..., I_P_OPG] + x) / (x / p[..., I_OPG_SAT] + p[..., I_D_OPG])
+
+
+def _rankl_bracket(PTH, p):
+    # eq. (RANKL): D_RANKL + β_RANKL/(N_RANKL·π_act(PTH/k_act)); the OBp carrying capacity cancels (MODEL_SPEC §2)
+    return p[..., I_D_RANKL] + p[..., I_BETA_RANKL] / (p[..., I_N_RANKL] * pi_act(PTH / p[..., I_K_ACT_PTH]))
+
+
+def signalling(state, mu, prm) -> dict:
+    """Signalling molecules at quasi-steady state (paper App. A-B; MODEL_SPEC §2).
+
+    Args:
+        state: ``(..., 5)`` [OCp, OCa, OBp, OBa, fbm].
+        mu: mechanical stimulus, broadcastable to ``state[..., 0]``.
+        prm: packed parameters ``(P,)`` or ``(..., P)``.
+
+    Returns:
+        dict of PTH, TGFb, RANK, OPG, RANKL, beta_mech [pM, pM/day].
+    """
+    y = np.asarray(state, dtype=np.float64)
+    p = np.asarray(prm, dtype=np.float64)
+    OCp, OCa, OBp, OBa = y[..., OCP], y[..., OCA], y[..., OBP], y[..., OBA]
+    PTH = p[..., I_PTH]  # eq. (pth)
+    TGFb = _tgfb(OCa, p)
+    RANK = p[..., I_N_RANK] * OCp
+    OPG = _opg(OBa, PTH, p)
+    bmech = beta_RANKL_mech(mu, p[..., I_KAPPA])  # eq. (kappa_eq): enters the numerator only
+    RANKL = ((p[..., I_BETA_RANKL] * OBp + bmech)
+             / ((1.0 + p[..., I_K_RANK_RANKL] * RANK + p[..., I_K_OPG_RANKL] * OPG) * _rankl_bracket(PTH, p)))
+    return dict(PTH=np.broadcast_to(PTH, TGFb.shape), TGFb=TGFb, RANK=RANK, OPG=OPG, RANKL=RANKL,
+                beta_mech=np.broadcast_to(bmech, TGFb.shape))
+
+
+def closed_form_steady_state(fbm, prm) -> dict:
+    """Calibrated steady state and progenitor pools at fbm, μ = 0, PTH = P_PTH (normal) (MODEL_SPEC §5.3).
+
+    The constraints ``kres OCa* = kform OBa* = χ_BV(fbm)`` are triangular and solved explicitly. Where
+    χ = 0 (fbm = 0 or 1) every quantity is 0.
+
+    Args:
+        fbm: bone volume fraction (clipped to [0, 1]), any shape.
+        prm: packed parameters ``(P,)`` or broadcastable rows.
+
+    Returns:
+        dict with chi, OCa, OBa, TGFb, OBp, OPG, RANKL, OCp [pM], OCu, OBu [pM] and the source terms
+        Q_OC = D_OCu·π_act(MCSF/k)·OCu, Q_OB = D_OBu·OBu [pM/day] that the kernels use.
+    """
+    p = np.asarray(prm, dtype=np.float64)
+    chi = chi_packed(fbm, p)
+    pos = chi > 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        OCa = chi / p[..., I_KRES]
+        OBa = chi / p[..., I_KFORM]
+        TGFb = _tgfb(OCa, p)
+        rep_obp = pi_rep(TGFb / p[..., I_K_OBP_TGFB])
+        OBp = p[..., I_A_OBA] * OBa / (p[..., I_D_OBP] * rep_obp)
+        Q_OB = (p[..., I_D_OBP] * rep_obp - p[..., I_P_OBP]) * OBp / pi_act(TGFb / p[..., I_K_OBU_TGFB])
+        PTHn = p[..., I_PTH_NORMAL]
+        OPG = _opg(OBa, PTHn, p)
+        A_L = p[..., I_BETA_RANKL] * OBp / _rankl_bracket(PTHn, p)
+        B_L = 1.0 + p[..., I_K_OPG_RANKL] * OPG
+        cR = p[..., I_K_RANK_RANKL] * p[..., I_N_RANK]
+        kp = p[..., I_K_OCP_RANKL]
+        T = p[..., I_A_OCA] * pi_act(TGFb / p[..., I_K_OCA_TGFB]) * OCa / p[..., I_D_OCP]
+        margin = A_L - T * kp * cR
+        OCp = T * (A_L + kp * B_L) / margin
+        RANKL = A_L / (B_L + cR * OCp)
+        # Q_OC = D_OCu π_M OCu = D_OCp π_act(RANKL/k_OCp) OCp / π_act(RANKL/k_OCu); the ratio of the two
+        # activator functions is (RANKL + k_OCu)/(RANKL + k_OCp), which stays finite as RANKL -> 0
+        Q_OC = p[..., I_D_OCP] * OCp * (RANKL + p[..., I_K_OCU_RANKL]) / (RANKL + kp)
+        pi_M = pi_act(p[..., I_MCSF] / p[..., I_K_OCU_MCSF])
+        OCu = Q_OC / (p[..., I_D_OCU] * pi_M)
+        OBu = Q_OB / p[..., I_D_OBU]
+    if np.any(pos & ~(margin > 0.0)):
+        raise BadInput("the calibrated steady state does not exist for these parameters (MODEL_SPEC §5.3 needs "
+                       "A_L > T·k_OCp·k_RANK·N_RANK); check the RANKL/RANK parameters.")
+    if np.any(pos & ~(Q_OB > 0.0)):
+        raise BadInput("the calibrated OBu is not positive (D_OBp·π_rep(TGFβ*) <= P_OBp); lower P_OBp_per_day.")
+    out = dict(chi=chi, OCa=OCa, OBa=OBa, TGFb=TGFb, OBp=OBp, OPG=OPG, RANKL=RANKL, OCp=OCp,
+               OCu=OCu, OBu=OBu, Q_OC=Q_OC, Q_OB=Q_OB)
+    return {k: np.where(pos, v, 0.0) for k, v in out.items()}
+
+
+def progenitor_sources(fbm, prm) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q_OC, Q_OB)`` [pM/day]: D_OCu·π_act(MCSF/k)·OCu(fbm) and D_OBu·OBu(fbm) (MODEL_SPEC §5.3)."""
+    s = closed_form_steady_state(fbm, prm)
+    return s["Q_OC"], s["Q_OB"]
+
+
+def production_destruction(state, mu, prm) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand side split per variable into production P ≥ 0 and destruction D ≥ 0 (MODEL_SPEC §3, §4, §11).
+
+    ``d y/dt = P − D``. OBp proliferation counts as production; for fbm, ``P = s_f·kform·OBa`` and
+    ``D = s_f·kres·OCa``. OCu and OBu are evaluated at the clipped fbm of ``state``.
+
+    Args:
+        state: ``(..., 5)`` [OCp, OCa, OBp, OBa, fbm].
+        mu: mechanical stimulus, broadcastable to ``state[..., 0]``.
+        prm: packed parameters.
+
+    Returns:
+        ``(P, D)``, each ``(..., 5)`` [pM/day, 1/day for fbm].
+    """
+    y = np.asarray(state, dtype=np.float64)
+    p = np.asarray(prm, dtype=np.float64)
+    OCp, OCa, OBp, OBa, f = (y[..., i] for i in range(N_STATE))
+    s = signalling(y, mu, p)
+    TGFb, RANKL = s["TGFb"], s["RANKL"]
+    Q_OC, Q_OB = progenitor_sources(np.clip(f, 0.0, 1.0), p)
+    diff_OCp = p[..., I_D_OCP] * pi_act(RANKL / p[..., I_K_OCP_RANKL]) * OCp        # D_OCp·π_act(RANKL/k)·OCp
+    diff_OBp = p[..., I_D_OBP] * pi_rep(TGFb / p[..., I_K_OBP_TGFB]) * OBp          # D_OBp·π_rep(TGFβ/k)·OBp
+    P = np.empty(np.broadcast_shapes(y.shape, p.shape[:-1] + (N_STATE,)))
+    D = np.empty_like(P)
+    P[..., OCP] = Q_OC * pi_act(RANKL / p[..., I_K_OCU_RANKL])                       # eq. dOCpdt
+    D[..., OCP] = diff_OCp
+    P[..., OCA] = diff_OCp                                                           # eq. dOCadt
+    D[..., OCA] = p[..., I_A_OCA] * pi_act(TGFb / p[..., I_K_OCA_TGFB]) * OCa
+    P[..., OBP] = (Q_OB * pi_act(TGFb / p[..., I_K_OBU_TGFB])                        # eq. dOBpdt
+                   + P_OBp_mech(mu, p[..., I_P_OBP], p[..., I_LAMBDA]) * OBp)
+    D[..., OBP] = diff_OBp
+    P[..., OBA] = diff_OBp                                                           # eq. dOBadt
+    D[..., OBA] = p[..., I_A_OBA] * OBa
+    P[..., FBM] = p[..., I_SF] * p[..., I_KFORM] * OBa                               # eq. fbm, with s_f (§4)
+    D[..., FBM] = p[..., I_SF] * p[..., I_KRES] * OCa
+    return P, D
+
+
+def rhs(state, mu, prm) -> np.ndarray:
+    """``d state/dt`` ``(..., 5)`` = P − D (see :func:`production_destruction`)."""
+    P, D = production_destruction(state, mu, prm)
+    return P - D
+
+
+def turnover_rate(state, prm) -> np.ndarray:
+    """Turnover χ = min(kres·OCa, kform·OBa) [1/day], reported **without** s_f (paper eq. turnover; MODEL_SPEC §4)."""
+    y = np.asarray(state, dtype=np.float64)
+    p = np.asarray(prm, dtype=np.float64)
+    return np.minimum(p[..., I_KRES] * y[..., OCA], p[..., I_KFORM] * y[..., OBA])
+
+
+def steady_state(fbm, prm) -> np.ndarray:
+    """Exact calibrated steady state ``(..., 5)`` for initial fbm (MODEL_SPEC §5.3: initialise every node with it).
+
+    Args:
+        fbm: bone volume fraction in [0, 1], any shape (NaN is rejected).
+        prm: packed parameters ``(P,)`` (or a :class:`ModelParams`, packed at normal PTH).
+    """
+    if isinstance(prm, ModelParams):
+        prm = pack_parameters(prm)
+    f = np.asarray(fbm, dtype=np.float64)
+    if not np.all(np.isfinite(f)) or np.any((f < 0.0) | (f > 1.0)):
+        raise BadInput("initial fbm must be finite and within [0, 1]; clip or mask the fbm field first.")
+    s = closed_form_steady_state(f, prm)
+    return np.stack([s["OCp"], s["OCa"], s["OBp"], s["OBa"], np.broadcast_to(f, s["OCp"].shape)], axis=-1)
+
+
+def steady_state_table(fbm_array, params: ModelParams) -> dict:
+    """The calibrated steady state at each fbm (normal PTH, μ = 0), as table columns (MODEL_SPEC §5.3).
+
+    Args:
+        fbm_array: 1-D fbm values in [0, 1].
+        params: model parameters.
+
+    Returns:
+        dict of 1-D arrays: fbm, chi_per_day, OCu_pM, OBu_pM, OCp_pM, OCa_pM, OBp_pM, OBa_pM, TGFb_pM,
+        RANKL_pM, OPG_pM.
+    """
+    f = np.atleast_1d(np.asarray(fbm_array, dtype=np.float64))
+    if f.ndim != 1 or not np.all(np.isfinite(f)) or np.any((f < 0.0) | (f > 1.0)):
+        raise BadInput("steady_state_table needs a 1-D array of fbm values within [0, 1].")
+    s = closed_form_steady_state(f, pack_parameters(params))
+    return {"fbm": f, "chi_per_day": s["chi"], "OCu_pM": s["OCu"], "OBu_pM": s["OBu"], "OCp_pM": s["OCp"],
+            "OCa_pM": s["OCa"], "OBp_pM": s["OBp"], "OBa_pM": s["OBa"], "TGFb_pM": s["TGFb"],
+            "RANKL_pM": s["RANKL"], "OPG_pM": s["OPG"]}

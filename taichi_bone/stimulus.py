@@ -1,0 +1,45 @@
+"""Mechanical stimulus and its coupling to the cells (paper eqs. (mech-stimulus), (kappa_eq),
+(proliferation_eq); MODEL_SPEC §9). NumPy float64; twins of :mod:`taichi_bone.kernels.stimulus`.
+
+* ``μ = (Ψ − Ψ₀)/(Ψ₀ + K)``, with Ψ₀ the SED of the initial fbm under normal loads (kept fixed) and
+  ``K = 1e-6 GPa``.
+* ``β_RANKL^mech = −κ μ`` for μ ≤ 0, else 0 [pM/day]; it enters only the numerator of RANKL (MODEL_SPEC §2).
+* ``P_OBp(μ) = P_OBp (1 + min(λ μ, 1))`` for μ > 0, else ``P_OBp`` [1/day] (saturates at ``2 P_OBp``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import BadInput
+
+
+def stimulus_mu(psi_GPa, psi0_GPa, K_GPa: float = 1e-6) -> np.ndarray:
+    """Mechanical stimulus μ [-] (paper eq. mech-stimulus; MODEL_SPEC §9).
+
+    Args:
+        psi_GPa: current strain energy density Ψ [GPa], any shape.
+        psi0_GPa: reference SED Ψ(r, 0) [GPa], same shape (initial fbm, normal loads).
+        K_GPa: regularisation K > 0 [GPa].
+
+    Returns:
+        μ with the broadcast shape of the inputs.
+    """
+    if not K_GPa > 0.0:
+        raise BadInput(f"the stimulus constant K = {K_GPa!r} GPa must be > 0; use K = 1e-6 GPa (paper).")
+    psi = np.asarray(psi_GPa, dtype=np.float64)
+    psi0 = np.asarray(psi0_GPa, dtype=np.float64)
+    return (psi - psi0) / (psi0 + K_GPa)  # eq. (mech-stimulus)
+
+
+def beta_RANKL_mech(mu, kappa_pM_per_day) -> np.ndarray:
+    """Mechanically induced RANKL production [pM/day] (paper eq. kappa_eq): ``−κ μ`` if μ ≤ 0, else 0."""
+    mu = np.asarray(mu, dtype=np.float64)
+    return np.where(mu <= 0.0, -np.asarray(kappa_pM_per_day, dtype=np.float64) * mu, 0.0)  # eq. (kappa_eq)
+
+
+def P_OBp_mech(mu, P_OBp_per_day, lambda_) -> np.ndarray:
+    """OBp proliferation rate [1/day] (paper eq. proliferation_eq): ``P (1 + min(λ μ, 1))`` if μ > 0, else P."""
+    mu = np.asarray(mu, dtype=np.float64)
+    P = np.asarray(P_OBp_per_day, dtype=np.float64)
+    lam = np.asarray(lambda_, dtype=np.float64)
+    return np.where(mu > 0.0, P * (1.0 + np.minimum(lam * mu, 1.0)), P)  # eq. (proliferation_eq)
