@@ -1,0 +1,222 @@
+"""Fixed-substep time integration of the cell ODEs with μ frozen per RVE (MODEL_SPEC §11).
+
+:class:`CellIntegrator` drives the Taichi kernel :func:`taichi_bone.kernels.cells.advance` (one launch per
+call advances every RVE through all its substeps); :func:`advance_numpy` is a vectorised NumPy
+implementation of the same schemes (the kernel's twin, also used by the benchmark).
+
+Schemes (MODEL_SPEC §11):
+
+* ``mprk22`` (default): second-order Patankar-type two-stage scheme, per-variable production P ≥ 0 and
+  destruction D ≥ 0, ``y¹ = (yⁿ + dt P(yⁿ)) / (1 + dt D(yⁿ)/yⁿ)``,
+  ``yⁿ⁺¹ = (yⁿ + dt/2 (P(yⁿ) + P(y¹))) / (1 + dt/2 (D(yⁿ) + D(y¹))/y¹)`` (divisions guarded by
+  ``NumericsParams.positivity_floor``); positive, keeps every steady state fixed;
+* ``rk4``: classical explicit RK4, the cross-check (stable for dt ≲ 0.36 day in the worst case);
+* ``si_euler``: first-order linearly implicit Euler (stage 1 of mprk22), for comparison only.
+
+After each substep fbm is clipped to [0, 1] and the cells to ≥ 0. The span of one call is cut into
+``nsteps = ceil(span/dt)`` equal substeps ``dt_eff = span/nsteps ≤ dt``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from taichi_bone.kernels import cells as K
+from taichi_bone.kernels.cells import (FLAG_NEGATIVE, FLAG_NONFINITE, FLAG_STIFF, RK4_NEG_ABS, RK4_NEG_REL,
+                                       RK4_REAL_STABILITY, SCHEME_CODES)
+
+from . import cells as C
+from .errors import BadInput, UnstableStep
+
+SCHEMES = tuple(SCHEME_CODES)
+_MAX_SUBSTEPS = 2 ** 27  # flags encode 8·substep + reason in an int32
+
+
+def substeps_for(t_span_days: float, dt_day: float) -> tuple[int, float]:
+    """``(nsteps, dt_eff)`` with ``nsteps = ceil(span/dt)`` (0 for an empty span) and ``dt_eff = span/nsteps``."""
+    if not (math.isfinite(t_span_days) and t_span_days >= 0.0):
+        raise BadInput(f"the time span {t_span_days!r} days must be finite and >= 0.")
+    if not (math.isfinite(dt_day) and dt_day > 0.0):
+        raise BadInput(f"the substep dt = {dt_day!r} day must be finite and > 0; use e.g. 0.25 day.")
+    if t_span_days == 0.0:
+        return 0, 0.0
+    n = max(1, math.ceil(t_span_days / dt_day * (1.0 - 1e-12)))
+    if n > _MAX_SUBSTEPS:
+        raise BadInput(f"{n} substeps in one call is too many; split the span ({t_span_days} days) into shorter "
+                       "intervals or use a larger dt.")
+    return n, t_span_days / n
+
+
+def scheme_code(scheme: str) -> int:
+    if scheme not in SCHEME_CODES:
+        raise BadInput(f"unknown integration scheme {scheme!r}; choose one of {list(SCHEMES)}.")
+    return SCHEME_CODES[scheme]
+
+
+def _check_inputs(state, mu, member, params_matrix):
+    y = np.ascontiguousarray(state, dtype=np.float64)
+    if y.ndim != 2 or y.shape[1] != C.N_STATE:
+        raise BadInput(f"state must have shape (n, 5) = [OCp, OCa, OBp, OBa, fbm] (got {np.shape(state)}).")
+    n = y.shape[0]
+    if not np.all(np.isfinite(y)):
+        raise BadInput("state contains non-finite values; initialise it with taichi_bone.cells.steady_state.")
+    if np.any(y[:, :4] < 0.0) or np.any((y[:, 4] < 0.0) | (y[:, 4] > 1.0)):
+        raise BadInput("state out of range: cell densities must be >= 0 and fbm within [0, 1]; clip it first.")
+    m = np.ascontiguousarray(np.broadcast_to(np.asarray(mu, dtype=np.float64), (n,)))
+    if not np.all(np.isfinite(m)):
+        raise BadInput("mu contains non-finite values; compute it with taichi_bone.stimulus.stimulus_mu.")
+    prm = C.check_packed(params_matrix)
+    mem = np.ascontiguousarray(np.broadcast_to(np.asarray(member), (n,))).astype(np.int32)
+    if np.any((mem < 0) | (mem >= prm.shape[0])):
+        raise BadInput(f"member indices must lie in [0, {prm.shape[0]}) (the rows of the parameter matrix).")
+    return y, m, mem, prm
+
+
+def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int):
+    bad = np.flatnonzero(flags)
+    first = bad[np.argmin(flags[bad] >> 3)]
+    k, reason = int(flags[first] >> 3), int(flags[first] & 7)
+    why = []
+    if reason & FLAG_NONFINITE:
+        why.append("the state became non-finite")
+    if reason & FLAG_NEGATIVE:
+        why.append("a cell density went negative beyond round-off")
+    if reason & FLAG_STIFF:
+        why.append(f"a loss rate times dt exceeded RK4's stability limit {RK4_REAL_STABILITY}")
+    fix = ("use the default scheme 'mprk22' or reduce dt to <= 0.25 day" if scheme == "rk4"
+           else "reduce dt, and check the parameters and the stimulus mu")
+    raise UnstableStep(f"unstable cell substep with scheme {scheme!r} at dt = {dt:.6g} day: {'; '.join(why)} "
+                       f"at substep {k + 1} of {nsteps} (t = {k * dt:.6g} days into the interval) in RVE {first} "
+                       f"({bad.size} RVE(s) affected); {fix}.")
+
+
+class CellIntegrator:
+    """Advance many RVEs (each with its ensemble member's parameters) on the Taichi kernel.
+
+    Args:
+        params_matrix: packed parameters ``(K, P)`` (or one row ``(P,)``) from :func:`taichi_bone.cells.pack_parameters`.
+        scheme: ``"mprk22"`` (default), ``"rk4"`` or ``"si_euler"``.
+
+    Taichi must be initialised (:func:`taichi_bone.runtime.init`) before :meth:`advance` is called.
+    """
+
+    def __init__(self, params_matrix, scheme: str = "mprk22"):
+        self.params = C.check_packed(params_matrix)
+        self.scheme = scheme
+        self.code = scheme_code(scheme)
+        self.last_flags: np.ndarray | None = None
+
+    def advance(self, state, mu, member, t_span_days: float, dt: float, out=None) -> np.ndarray:
+        """Advance ``state`` by ``t_span_days`` with substeps ``≤ dt`` and μ frozen.
+
+        Args:
+            state: ``(n, 5)`` [OCp, OCa, OBp, OBa, fbm] (pM, fraction).
+            mu: ``(n,)`` stimulus (or a scalar).
+            member: ``(n,)`` ensemble member of each RVE (row of the parameter matrix; or a scalar).
+            t_span_days: interval length [day].
+            dt: requested substep [day]; the effective one is ``span/ceil(span/dt)``.
+            out: optional C-contiguous float64 ``(n, 5)`` array to write into (may be ``state`` itself).
+
+        Returns:
+            The new state ``(n, 5)``.
+
+        Raises:
+            UnstableStep: a substep left the stability region (message names the substep and the fix).
+        """
+        y, m, mem, _ = _check_inputs(state, mu, member, self.params)
+        nsteps, dt_eff = substeps_for(float(t_span_days), float(dt))
+        if out is None:
+            out = y.copy() if y is state else y
+        else:
+            if not (isinstance(out, np.ndarray) and out.shape == y.shape and out.dtype == np.float64
+                    and out.flags.c_contiguous):
+                raise BadInput(f"out must be a C-contiguous float64 array of shape {y.shape}.")
+            if out is not y:
+                np.copyto(out, y)
+        flags = np.zeros(y.shape[0], dtype=np.int32)
+        if nsteps > 0 and y.shape[0] > 0:
+            K.advance(out, m, mem, self.params, nsteps, dt_eff, self.code, flags)
+        self.last_flags = flags
+        if np.any(flags):
+            _raise_unstable(flags, self.scheme, dt_eff, nsteps)
+        return out
+
+
+# --------------------------------------------------------------------------------------------------
+# NumPy twin of the kernel schemes
+# --------------------------------------------------------------------------------------------------
+def _patankar(num, dloss, w, floor):
+    return num / (1.0 + dloss / np.maximum(w, floor[:, None]))
+
+
+def _clip(y):
+    y[:, :4] = np.maximum(y[:, :4], 0.0)
+    y[:, 4] = np.clip(y[:, 4], 0.0, 1.0)
+    return y
+
+
+def _substep_numpy(y, mu, rows, dt, code):
+    floor = rows[:, C.I_FLOOR]
+    reason = np.zeros(y.shape[0], dtype=np.int32)
+    P0, D0 = C.production_destruction(y, mu, rows)
+    if code == 0:
+        y1 = _patankar(y + dt * P0, dt * D0, y, floor)
+        P1, D1 = C.production_destruction(y1, mu, rows)
+        ynew = _patankar(y + 0.5 * dt * (P0 + P1), 0.5 * dt * (D0 + D1), y1, floor)
+    elif code == 1:
+        rate = np.max(D0[:, :4] / np.maximum(y[:, :4], floor[:, None]), axis=1)
+        reason |= np.where(rate * dt > RK4_REAL_STABILITY, FLAG_STIFF, 0).astype(np.int32)
+        k1 = P0 - D0
+        k2 = C.rhs(y + 0.5 * dt * k1, mu, rows)
+        k3 = C.rhs(y + 0.5 * dt * k2, mu, rows)
+        k4 = C.rhs(y + dt * k3, mu, rows)
+        ynew = y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        neg = np.any(ynew[:, :4] < -RK4_NEG_REL * y[:, :4] - RK4_NEG_ABS, axis=1)
+        reason |= np.where(neg, FLAG_NEGATIVE, 0).astype(np.int32)
+    else:
+        ynew = _patankar(y + dt * P0, dt * D0, y, floor)
+    reason |= np.where(np.all(np.isfinite(ynew), axis=1), 0, FLAG_NONFINITE).astype(np.int32)
+    return ynew, reason
+
+
+def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: float,
+                  scheme: str = "mprk22") -> np.ndarray:
+    """Vectorised NumPy implementation of the kernel schemes (same substeps, clipping and flags).
+
+    Args:
+        state: ``(n, 5)`` [OCp, OCa, OBp, OBa, fbm].
+        mu: ``(n,)`` or scalar stimulus; member: ``(n,)`` or scalar member index.
+        params_matrix: ``(K, P)`` packed parameters.
+        t_span_days, dt: interval [day] and requested substep [day].
+        scheme: ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
+
+    Returns:
+        The new state ``(n, 5)``.
+
+    Raises:
+        UnstableStep: as :meth:`CellIntegrator.advance`.
+    """
+    code = scheme_code(scheme)
+    y, m, mem, prm = _check_inputs(state, mu, member, params_matrix)
+    nsteps, dt_eff = substeps_for(float(t_span_days), float(dt))
+    rows = prm[mem]
+    y = y.copy()
+    active = np.ones(y.shape[0], dtype=bool)
+    flags = np.zeros(y.shape[0], dtype=np.int32)
+    for k in range(nsteps):
+        idx = np.flatnonzero(active) if not active.all() else slice(None)
+        ynew, reason = _substep_numpy(y[idx], m[idx], rows[idx], dt_eff, code)
+        bad = reason != 0
+        if np.any(bad):
+            ids = np.arange(y.shape[0])[idx][bad]
+            flags[ids] = 8 * k + reason[bad]
+            active[ids] = False
+            ynew = ynew[~bad]
+            idx = np.arange(y.shape[0])[idx][~bad]
+        y[idx] = _clip(ynew)
+        if not active.any():
+            break
+    if np.any(flags):
+        _raise_unstable(flags, scheme, dt_eff, nsteps)
+    return y
