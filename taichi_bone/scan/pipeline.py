@@ -1,0 +1,289 @@
+"""Scan → initial bone volume fraction field fbm(y, z, 0) on the model grid (MODEL_SPEC §12, P §2.5).
+
+Stages: read (loader) → optional smoothing → binarisation (Otsu / fixed level / already binary)
+→ sub-periosteal mask M → 2 mm disk average restricted to M → bicubic sampling on the model
+grid → crop to the section, in the model frame (y antero-posterior +anterior, z medio-lateral
++lateral) given by the stored / user / estimated orientation.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from taichi_bone.errors import BadInput
+from taichi_bone.scan import imageops
+from taichi_bone.scan.frame import Orientation, coerce_orientation, estimate_orientation, frame_meta, node_grid
+from taichi_bone.scan.loader import (GRID_SUFFIXES, check_pixel_um, load_fbm_grid, load_image, save_section,
+                                     to_grey)
+from taichi_bone.section import Section
+
+SECTION_WIDTH_MM = (15.0, 50.0)
+
+
+@dataclass
+class Stages:
+    """Intermediate images of :func:`prepare` (image layout, pixel size ``pixel_um``).
+
+    Attributes:
+        image: (H, W) float64 grey image scaled to [0, 1] (bone bright).
+        bone: (H, W) bool binarised bone (inside M).
+        mask: (H, W) bool sub-periosteal mask M.
+        fbm_pixels: (H, W) float64 pixel fbm map, NaN outside M (None for the node-only path).
+        section: the result on the model grid.
+    """
+
+    image: np.ndarray
+    bone: np.ndarray
+    mask: np.ndarray
+    fbm_pixels: np.ndarray | None
+    section: Section
+    pixel_um: float
+    threshold: float | None
+    orientation: Orientation
+    info: dict = field(default_factory=dict)
+
+    def save(self, out_dir) -> list[Path]:
+        """Write one PNG per stage into ``out_dir`` and return their paths."""
+        import imageio.v3 as iio
+        from matplotlib import colormaps
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = []
+
+        def put(name, arr):
+            p = out / name
+            iio.imwrite(p, arr)
+            paths.append(p)
+
+        put("stage1_image.png", np.round(np.clip(self.image, 0, 1) * 255).astype(np.uint8))
+        put("stage2_binary.png", (self.bone * 255).astype(np.uint8))
+        put("stage3_mask.png", (self.mask * 255).astype(np.uint8))
+        cmap = colormaps["viridis"]
+        if self.fbm_pixels is not None:
+            f = self.fbm_pixels
+            rgb = (cmap(np.nan_to_num(f, nan=0.0))[..., :3] * 255).astype(np.uint8)
+            rgb[~np.isfinite(f)] = 255
+            put("stage4_fbm_pixels.png", rgb)
+        g = self.section.fbm[::-1]           # model y (anterior) up, z (lateral) right
+        rgb = (cmap(np.nan_to_num(g, nan=0.0))[..., :3] * 255).astype(np.uint8)
+        rgb[~np.isfinite(g)] = 255
+        put("stage5_fbm_grid.png", np.repeat(np.repeat(rgb, 8, axis=0), 8, axis=1))
+        return paths
+
+
+def binarise(img: np.ndarray, threshold="otsu", bone_bright: bool = True, mask: np.ndarray | None = None):
+    """Bone mask from a grey image (MODEL_SPEC §12 step 2). Returns (bone (H, W) bool, level or None).
+
+    ``threshold``: 'otsu' (256-bin Otsu; with ``mask`` it is computed inside the mask), a number
+    (bone = value >= level, in the image's units) or 'binary' (image already two-valued).
+    """
+    if img.dtype == bool:
+        return (img if bone_bright else ~img).copy(), None
+    v = img if bone_bright else -img
+    if isinstance(threshold, str):
+        if threshold == "otsu":
+            t = imageops.otsu_threshold(v[mask] if mask is not None else v)
+            return v >= t, (t if bone_bright else -t)
+        if threshold == "binary":
+            u = np.unique(img)
+            if u.size > 2:
+                raise BadInput(f"threshold='binary' but the image has {u.size} grey levels; use threshold='otsu' or a "
+                               "level")
+            if u.size < 2:
+                raise BadInput(f"the image is constant (all pixels = {u[0]:g}); give a real scan")
+            return v >= v.max(), None
+        raise BadInput(f"threshold {threshold!r} not understood; use 'otsu', 'binary' or a grey level")
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        raise BadInput(f"threshold {threshold!r} not understood; use 'otsu', 'binary' or a grey level") from None
+    return (img >= t) if bone_bright else (img <= t), t
+
+
+def _scaled(img: np.ndarray, bone_bright: bool) -> np.ndarray:
+    if img.dtype == bool:
+        a = img.astype(np.float64)
+    else:
+        lo, hi = float(img.min()), float(img.max())
+        a = (img - lo) / (hi - lo) if hi > lo else np.zeros_like(img)
+    return a if bone_bright else 1.0 - a
+
+
+def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None = None, threshold="otsu",
+            orientation=None, save_stages: bool = True, bone_bright: bool = True, smoothing_um: float = 0.0,
+            closing_mm: float = 0.4, mask: np.ndarray | None = None, fbm_method: str = "field",
+            section_width_mm=SECTION_WIDTH_MM, disk_diameter_mm: float = 2.0, origin=None):
+    """Scan (file or array) → (Section on the model grid, Stages) (MODEL_SPEC §12).
+
+    Args:
+        scan: image path (PNG/TIFF/BMP/...) or a 2-D array (then ``pixel_um`` is required).
+        out_dir: if given, writes ``fbm.npy``, ``section.json`` and (``save_stages``) stage PNGs.
+        spacing_mm: model grid spacing (mm), at least the pixel size (0.8 mm: the paper's).
+        pixel_um: pixel size (µm); default from the file's metadata.
+        threshold: 'otsu' (whole image, then again inside M), a grey level, or 'binary'.
+        orientation: None (file frame, else estimated), 'auto', (rotation_deg, mirror),
+            {'rotation_deg': .., 'mirror': ..}, {'anterior': 'up', 'medial': 'left'} or an Orientation.
+        bone_bright: polarity (bone bright in microradiographs).
+        smoothing_um: optional Gaussian smoothing σ (µm) before thresholding (noisy or coarse scans).
+        closing_mm: closing radius sealing periosteal breaks.
+        mask: optional user sub-periosteal mask (H, W) bool instead of the automatic one.
+        fbm_method: 'field' (FFT pixel map + bicubic sampling) or 'nodes' (disk sums at the nodes).
+        section_width_mm: plausible (min, max) section width, None to skip the check.
+        disk_diameter_mm: averaging disk (2 mm in the paper).
+        origin: model-frame origin: None (the image centre for files whose frame says so, else the
+            centroid of M), 'image_centre', 'centroid' or a (row, col) pixel position.
+    Returns:
+        (Section, Stages). Section.meta holds source, pixel size, threshold, mask size, frame.
+    """
+    if isinstance(scan, (str, Path)):
+        p = Path(scan)
+        img, hum, info = load_image(p, pixel_um)
+    else:
+        img = to_grey(np.asarray(scan))
+        if pixel_um is None:
+            raise BadInput("the pixel size is missing for an array scan; pass pixel_um (µm)")
+        hum = check_pixel_um(pixel_um, "argument")
+        info = {"source": "array", "pixel_source": "argument", "file_meta": {}}
+    h = hum * 1e-3
+    try:
+        spacing_mm = float(spacing_mm)
+    except (TypeError, ValueError):
+        raise BadInput(f"spacing_mm must be a number of mm, got {spacing_mm!r}") from None
+    if not (np.isfinite(spacing_mm) and spacing_mm > 0):
+        raise BadInput(f"spacing_mm must be positive, got {spacing_mm}")
+    if spacing_mm < h:
+        raise BadInput(f"grid spacing {spacing_mm} mm is smaller than a pixel ({hum:g} µm); use spacing_mm >= "
+                       f"{h:g}")
+    if fbm_method not in ("field", "nodes"):
+        raise BadInput(f"fbm_method {fbm_method!r} not understood; use 'field' or 'nodes'")
+    radius_mm = 0.5 * disk_diameter_mm
+    imageops.check_image_fits_disk(img.shape, h, radius_mm)
+    if img.dtype != bool and smoothing_um > 0:
+        img = ndimage.gaussian_filter(img, smoothing_um / hum)
+
+    # binarisation and M (MODEL_SPEC §12 steps 2-3; SCAN_RECIPE §7: Otsu on the image, then inside M)
+    bone0, t0 = binarise(img, threshold, bone_bright)
+    if not bone0.any():
+        raise BadInput("no bone was found: no pixel is above the threshold; check the threshold and bone_bright")
+    if bone0.all():
+        raise BadInput("the whole image is bone after thresholding (no background); check the threshold, the "
+                       "polarity (bone_bright) or crop less tightly")
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        if m.shape != img.shape:
+            raise BadInput(f"the user mask has shape {m.shape}, the image {img.shape}; give a mask of the image size")
+        if not m.any():
+            raise BadInput("the user mask is empty; give the sub-periosteal region as True")
+    else:
+        m = imageops.periosteal_mask(bone0, h, closing_mm)
+    if threshold == "otsu" and img.dtype != bool:
+        bone, t = binarise(img, "otsu", bone_bright, mask=m)
+    else:
+        bone, t = bone0, t0
+    bone &= m
+    if not bone.any():
+        raise BadInput("no bone inside the sub-periosteal mask; check the threshold and the mask")
+    rows_m = np.nonzero(m.any(axis=1))[0]
+    cols_m = np.nonzero(m.any(axis=0))[0]
+    width = max(rows_m[-1] - rows_m[0] + 1, cols_m[-1] - cols_m[0] + 1) * h
+    if section_width_mm is not None and not (section_width_mm[0] <= width <= section_width_mm[1]):
+        raise BadInput(f"the section is {width:.1f} mm wide at {hum:g} µm pixels, outside the plausible "
+                       f"{section_width_mm[0]:g}–{section_width_mm[1]:g} mm for a femoral midshaft; check the "
+                       "pixel size (pixel_um)")
+
+    # frame
+    fmeta = info.get("file_meta", {}) or {}
+    file_frame = fmeta.get("frame") if isinstance(fmeta, dict) else None
+    o = coerce_orientation(orientation, file_frame)
+    extra = {}
+    if o == "auto":
+        o, extra = estimate_orientation(m, h)
+    if origin is None:
+        origin = "image_centre" if (file_frame and file_frame.get("origin") == "image_centre"
+                                    and o.source == "file") else "centroid"
+    if isinstance(origin, str):
+        if origin == "image_centre":
+            origin_rc = ((img.shape[0] - 1) / 2.0, (img.shape[1] - 1) / 2.0)
+            extra["origin"] = "image centre"
+        elif origin == "centroid":
+            rr, cc = np.nonzero(m)
+            origin_rc = (float(rr.mean()), float(cc.mean()))
+            extra["origin"] = "centroid of the sub-periosteal mask"
+        else:
+            raise BadInput(f"origin {origin!r} not understood; use 'image_centre', 'centroid' or (row, col)")
+    else:
+        origin_rc = (float(origin[0]), float(origin[1]))
+        extra["origin"] = "given pixel position"
+
+    # fbm (step 4) and the grid (step 5)
+    y0, z0, inside, rows, cols = node_grid(m, h, spacing_mm, origin_rc, o)
+    grid = np.full(inside.shape, np.nan)
+    if fbm_method == "field":
+        fpix = imageops.fbm_field(bone, m, h, radius_mm)
+        grid[inside] = imageops.sample_cubic(fpix, m, rows[inside], cols[inside])
+    else:
+        fpix = None
+        grid[inside] = imageops.fbm_at_points(bone, m, h, rows[inside], cols[inside], radius_mm)
+    meta = {"source": info["source"], "pixel_um": hum, "pixel_source": info["pixel_source"],
+            "threshold": None if t is None else float(t), "threshold_method": str(threshold),
+            "mask_pixels": int(m.sum()), "mask_area_mm2": float(m.sum() * h * h), "section_width_mm": float(width),
+            "nodes_inside": int(inside.sum()), "spacing_mm": spacing_mm, "fbm_method": fbm_method,
+            "disk_diameter_mm": disk_diameter_mm, "frame": frame_meta(o, origin_rc, h, extra)}
+    if fmeta:
+        meta["scan_meta"] = {k: v for k, v in fmeta.items() if k != "frame"}
+    section = Section(fbm=grid, spacing_mm=spacing_mm, y0_mm=y0, z0_mm=z0, meta=meta)
+    stages = Stages(image=_scaled(img, bone_bright), bone=bone, mask=m, fbm_pixels=fpix, section=section,
+                    pixel_um=hum, threshold=None if t is None else float(t), orientation=o, info=info)
+    if out_dir is not None:
+        save_section(section, out_dir)
+        if save_stages:
+            stages.save(out_dir)
+    return section, stages
+
+
+def load_section(path, spacing_mm: float | None = None, **prepare_kwargs) -> Section:
+    """A Section from a scan image (run through :func:`prepare`) or an fbm grid (.npy/.csv/.nc, or a folder
+    written by ``prepare``)."""
+    p = Path(path)
+    if p.is_dir() or p.suffix.lower() in GRID_SUFFIXES:
+        return load_fbm_grid(p, spacing_mm)
+    sec, _ = prepare(p, spacing_mm=0.8 if spacing_mm is None else spacing_mm, **prepare_kwargs)
+    return sec
+
+
+# ---------------------------------------------------------------- bundled scans
+
+
+def bundled_scan_path(preset: str = "young") -> Path:
+    """Path of the bundled binarised scan ``assets/<preset>.png`` (14 µm, 1-bit)."""
+    from taichi_bone.scan.presets import PRESETS
+    if preset not in PRESETS:
+        raise BadInput(f"no bundled scan {preset!r}; choose one of {', '.join(PRESETS)}")
+    import taichi_bone.assets as assets
+    p = Path(assets.__file__).parent / f"{preset}.png"
+    if not p.is_file():
+        raise BadInput(f"the bundled scan {p} is missing; regenerate it with scripts/make_assets.py")
+    return p
+
+
+def bundled_sidecar(preset: str = "young") -> dict:
+    return json.loads(bundled_scan_path(preset).with_suffix(".json").read_text())
+
+
+_BUNDLED_CACHE: dict = {}
+
+
+def bundled_section(preset: str = "young", spacing_mm: float = 0.8) -> Section:
+    """The bundled scan prepared on the model grid (cached in memory per process; returns a copy)."""
+    key = (preset, float(spacing_mm))
+    if key not in _BUNDLED_CACHE:
+        sec, _ = prepare(bundled_scan_path(preset), spacing_mm=spacing_mm, threshold="binary")
+        _BUNDLED_CACHE[key] = sec
+    s = _BUNDLED_CACHE[key]
+    return Section(fbm=s.fbm.copy(), spacing_mm=s.spacing_mm, y0_mm=s.y0_mm, z0_mm=s.z0_mm,
+                   meta=json.loads(json.dumps(s.meta)))
