@@ -21,9 +21,9 @@ at its last good state and sets ``flags[i] = 8·substep + reason`` (reason bits 
 :data:`FLAG_NEGATIVE`, :data:`FLAG_STIFF`).
 """
 import taichi as ti
+from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
 
 from taichi_bone import cells as C
-from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
 
 SCHEME_CODES = {"mprk22": 0, "rk4": 1, "si_euler": 2}
 FLAG_NONFINITE = 1
@@ -41,15 +41,16 @@ vec5 = ti.types.vector(5, ti.f64)
 Consts = ti.types.struct(
     cT0=ti.f64, cT1=ti.f64,                      # TGFβ = cT0 + cT1·OCa                        (§2, App. B)
     g=ti.f64, gn=ti.f64,                         # OPG production per OBa at current / normal PTH (§2)
-    POPG=ti.f64, OPGsat=ti.f64, DOPG=ti.f64,
+    POPG=ti.f64, iOPGsat=ti.f64, DOPG=ti.f64,
     kOPG=ti.f64, cR=ti.f64,                      # k_OPG^RANKL, k_RANK^RANKL·N_OCp^RANK
     cL1=ti.f64, cL0=ti.f64, cL1n=ti.f64,         # RANKL numerator terms over the bracket        (§2)
-    kOCp=ti.f64, kOCu=ti.f64, DOCp=ti.f64, AOCa=ti.f64, kOCa=ti.f64,
+    kOCp=ti.f64, kOCu=ti.f64, DOCp=ti.f64, iDOCp=ti.f64, AOCa=ti.f64, kOCa=ti.f64,
     kOBu=ti.f64, DOBp=ti.f64, kOBp=ti.f64, AOBa=ti.f64,
+    cOBp=ti.f64, DkOBp=ti.f64,                   # A_OBa/(D_OBp·k_OBp^TGFβ), D_OBp·k_OBp^TGFβ
     POBp0=ti.f64, POBp=ti.f64,                   # baseline P_OBp (closed form), P_OBp(μ)        (§9)
-    kres=ti.f64, kform=ti.f64, sfkres=ti.f64, sfkform=ti.f64,
-    dcode=ti.f64, dA=ti.f64, da=ti.f64, db=ti.f64, dchimax=ti.f64, dq=ti.f64, dfp=ti.f64,
-    floor=ti.f64,
+    ikres=ti.f64, ikform=ti.f64, sfkres=ti.f64, sfkform=ti.f64,
+    dcode=ti.f64, dA=ti.f64, da=ti.f64, db=ti.f64, dchimax=ti.f64, dq=ti.f64, dfp=ti.f64, idfp=ti.f64,
+    i1mdfp=ti.f64, floor=ti.f64,
 )
 
 
@@ -80,18 +81,21 @@ def load_consts(params: ti.template(), m, mu):
         cT1=params[m, C.I_N_TGFB] * kres / (params[m, C.I_DELTA] * params[m, C.I_D_TGFB]),
         g=opg_per_oba * pi_rep(PTH / params[m, C.I_K_REP_PTH]),
         gn=opg_per_oba * pi_rep(PTHn / params[m, C.I_K_REP_PTH]),
-        POPG=params[m, C.I_P_OPG], OPGsat=params[m, C.I_OPG_SAT], DOPG=params[m, C.I_D_OPG],
+        POPG=params[m, C.I_P_OPG], iOPGsat=1.0 / params[m, C.I_OPG_SAT], DOPG=params[m, C.I_D_OPG],
         kOPG=params[m, C.I_K_OPG_RANKL], cR=params[m, C.I_K_RANK_RANKL] * params[m, C.I_N_RANK],
         cL1=bR / bracket_c, cL0=beta_rankl_mech(mu, params[m, C.I_KAPPA]) / bracket_c, cL1n=bR / bracket_n,
         kOCp=params[m, C.I_K_OCP_RANKL], kOCu=params[m, C.I_K_OCU_RANKL], DOCp=params[m, C.I_D_OCP],
-        AOCa=params[m, C.I_A_OCA], kOCa=params[m, C.I_K_OCA_TGFB],
+        iDOCp=1.0 / params[m, C.I_D_OCP], AOCa=params[m, C.I_A_OCA], kOCa=params[m, C.I_K_OCA_TGFB],
         kOBu=params[m, C.I_K_OBU_TGFB], DOBp=params[m, C.I_D_OBP], kOBp=params[m, C.I_K_OBP_TGFB],
         AOBa=params[m, C.I_A_OBA],
+        cOBp=params[m, C.I_A_OBA] / (params[m, C.I_D_OBP] * params[m, C.I_K_OBP_TGFB]),
+        DkOBp=params[m, C.I_D_OBP] * params[m, C.I_K_OBP_TGFB],
         POBp0=params[m, C.I_P_OBP], POBp=p_obp_mech(mu, params[m, C.I_P_OBP], params[m, C.I_LAMBDA]),
-        kres=kres, kform=kform, sfkres=sf * kres, sfkform=sf * kform,
+        ikres=1.0 / kres, ikform=1.0 / kform, sfkres=sf * kres, sfkform=sf * kform,
         dcode=params[m, C.I_DOME_CODE], dA=params[m, C.I_DOME_A], da=params[m, C.I_DOME_AEXP],
         db=params[m, C.I_DOME_BEXP], dchimax=params[m, C.I_DOME_CHI_MAX], dq=params[m, C.I_DOME_Q],
-        dfp=params[m, C.I_DOME_F_PEAK], floor=params[m, C.I_FLOOR],
+        dfp=params[m, C.I_DOME_F_PEAK], idfp=1.0 / params[m, C.I_DOME_F_PEAK],
+        i1mdfp=1.0 / (1.0 - params[m, C.I_DOME_F_PEAK]), floor=params[m, C.I_FLOOR],
     )
 
 
@@ -103,10 +107,10 @@ def chi_dome(f, c):
         if c.dcode == 0.0:
             chi = c.dA * ti.exp(c.da * ti.log(f) + c.db * ti.log(1.0 - f))  # A f^a (1-f)^b
         elif f <= c.dfp:
-            u = 1.0 - f / c.dfp
+            u = 1.0 - f * c.idfp
             chi = c.dchimax * (1.0 - u * u * u)
         else:
-            x = (f - c.dfp) / (1.0 - c.dfp)
+            x = (f - c.dfp) * c.i1mdfp
             chi = c.dchimax * (1.0 - ti.exp(c.dq * ti.log(x)))
     return chi
 
@@ -114,25 +118,33 @@ def chi_dome(f, c):
 @ti.func
 def sources(f, c):
     """Closed-form calibrated sources (MODEL_SPEC §5.3) at fbm f (clipped):
-    Q_OC = D_OCu·π_act(MCSF/k)·OCu(f), Q_OB = D_OBu·OBu(f) [pM/day]."""
+    Q_OC = D_OCu·π_act(MCSF/k)·OCu(f), Q_OB = D_OBu·OBu(f) [pM/day].
+
+    Same algebra as ``taichi_bone.cells.closed_form_steady_state`` rearranged to four divisions:
+    with ``T_q = A_OCa π_act(TGFβ*/k) OCa*/D_OCp``, ``N = A_L − T_q k_OCp k_RANK N^RANK`` and
+    ``M = B_L + k_RANK N^RANK T_q`` one has ``RANKL* = N/M`` and ``Q_OC = D_OCp T_q (1 + k_OCu M/N)``;
+    ``OBp* = A_OBa OBa* (k_OBp + TGFβ*)/(D_OBp k_OBp)`` and
+    ``Q_OB = (D_OBp k_OBp − P_OBp (k_OBp + TGFβ*)) OBp* (TGFβ* + k_OBu)/((k_OBp + TGFβ*) TGFβ*)``.
+    """
     chi = chi_dome(f, c)
     q_oc = 0.0
     q_ob = 0.0
     if chi > 0.0:
-        OCa = chi / c.kres
-        OBa = chi / c.kform
+        OCa = chi * c.ikres
+        OBa = chi * c.ikform
         T = c.cT0 + c.cT1 * OCa
-        rep = c.kOBp / (c.kOBp + T)                          # π_rep(TGFβ*/k_OBp)
-        OBp = c.AOBa * OBa / (c.DOBp * rep)
-        q_ob = (c.DOBp * rep - c.POBp0) * OBp * (T + c.kOBu) / T
+        kT = c.kOBp + T
+        OBp = c.cOBp * OBa * kT
+        q_ob = (c.DkOBp - c.POBp0 * kT) * c.cOBp * OBa * (T + c.kOBu) / T
         x = c.gn * OBa
-        OPG = (c.POPG + x) / (x / c.OPGsat + c.DOPG)
+        OPG = (c.POPG + x) / (x * c.iOPGsat + c.DOPG)
         A_L = c.cL1n * OBp
         B_L = 1.0 + c.kOPG * OPG
-        Tq = c.AOCa * T / (T + c.kOCa) * OCa / c.DOCp
-        OCp = Tq * (A_L + c.kOCp * B_L) / (A_L - Tq * c.kOCp * c.cR)
-        L = A_L / (B_L + c.cR * OCp)
-        q_oc = c.DOCp * OCp * (L + c.kOCu) / (L + c.kOCp)
+        flux = c.AOCa * T / (T + c.kOCa) * OCa            # D_OCp·T_q
+        Tq = flux * c.iDOCp
+        N = A_L - Tq * c.kOCp * c.cR
+        M = B_L + c.cR * Tq
+        q_oc = flux * (1.0 + c.kOCu * M / N)
     return q_oc, q_ob
 
 
@@ -145,7 +157,7 @@ def prod_dest(y, c):
     OBa = y[3]
     T = c.cT0 + c.cT1 * OCa                                   # TGFβ with δ (App. B)
     x = c.g * OBa                                             # β_OPG·(OBa/γ)·π_rep(PTH/k)
-    OPG = (c.POPG + x) / (x / c.OPGsat + c.DOPG)
+    OPG = (c.POPG + x) / (x * c.iOPGsat + c.DOPG)
     L = (c.cL1 * OBp + c.cL0) / (1.0 + c.cR * OCp + c.kOPG * OPG)   # RANKL, β_mech in the numerator
     q_oc, q_ob = sources(ti.min(ti.max(y[4], 0.0), 1.0), c)
     d_ocp = c.DOCp * L / (L + c.kOCp) * OCp
@@ -164,11 +176,13 @@ def prod_dest(y, c):
 
 
 @ti.func
-def patankar(y, num, dloss, w, floor):
-    """``num / (1 + dloss/max(w, floor))`` element-wise (the Patankar weight of MODEL_SPEC §11)."""
+def patankar(num, dloss, w, floor):
+    """``num / (1 + dloss/w')`` = ``num·w'/(w' + dloss)`` with ``w' = max(w, floor)``, element-wise
+    (the Patankar weight of MODEL_SPEC §11)."""
     out = vec5(0.0)
     for j in ti.static(range(5)):
-        out[j] = num[j] / (1.0 + dloss[j] / ti.max(w[j], floor))
+        wj = ti.max(w[j], floor)
+        out[j] = num[j] * wj / (wj + dloss[j])
     return out
 
 
@@ -197,9 +211,9 @@ def substep(y, c, dt, scheme: ti.template()):
     ynew = y
     if ti.static(scheme == 0):      # MPRK22 (MODEL_SPEC §11)
         P0, D0 = prod_dest(y, c)
-        y1 = patankar(y, y + dt * P0, dt * D0, y, c.floor)
+        y1 = patankar(y + dt * P0, dt * D0, y, c.floor)
         P1, D1 = prod_dest(y1, c)
-        ynew = patankar(y, y + 0.5 * dt * (P0 + P1), 0.5 * dt * (D0 + D1), y1, c.floor)
+        ynew = patankar(y + 0.5 * dt * (P0 + P1), 0.5 * dt * (D0 + D1), y1, c.floor)
     elif ti.static(scheme == 1):    # classical RK4
         P0, D0 = prod_dest(y, c)
         rate = 0.0
@@ -220,7 +234,7 @@ def substep(y, c, dt, scheme: ti.template()):
                 reason |= FLAG_NEGATIVE
     else:                           # linearly implicit Euler
         P0, D0 = prod_dest(y, c)
-        ynew = patankar(y, y + dt * P0, dt * D0, y, c.floor)
+        ynew = patankar(y + dt * P0, dt * D0, y, c.floor)
     if not finite(ynew):
         reason |= FLAG_NONFINITE
     return ynew, reason

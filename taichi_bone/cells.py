@@ -148,7 +148,7 @@ def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -
                                                   * bracket)
         res = (c.D_OCp_per_day * pi_act(RANKL / c.k_OCp_RANKL_pM) * bone.OCp_old_pM
                - c.A_OCa_per_day * pi_act(T / c.k_OCa_TGFb_pM) * OCa)
-        return res, dict(OCa=OCa, OBp=OBp, OBa=OBa, TGFb=T, RANKL=RANKL, OPG=OPG)
+        return res, {"OCa": OCa, "OBp": OBp, "OBa": OBa, "TGFb": T, "RANKL": RANKL, "OPG": OPG}
 
     # OCa balance: positive as OCa -> 0, negative at 1 pM (the OCp -> OCa flux is at most D_OCp·OCp_old)
     lo, hi = 1e-300, 1.0
@@ -284,8 +284,8 @@ def signalling(state, mu, prm) -> dict:
     bmech = beta_RANKL_mech(mu, p[..., I_KAPPA])  # eq. (kappa_eq): enters the numerator only
     RANKL = ((p[..., I_BETA_RANKL] * OBp + bmech)
              / ((1.0 + p[..., I_K_RANK_RANKL] * RANK + p[..., I_K_OPG_RANKL] * OPG) * _rankl_bracket(PTH, p)))
-    return dict(PTH=np.broadcast_to(PTH, TGFb.shape), TGFb=TGFb, RANK=RANK, OPG=OPG, RANKL=RANKL,
-                beta_mech=np.broadcast_to(bmech, TGFb.shape))
+    return {"PTH": np.broadcast_to(PTH, TGFb.shape), "TGFb": TGFb, "RANK": RANK, "OPG": OPG, "RANKL": RANKL,
+                "beta_mech": np.broadcast_to(bmech, TGFb.shape)}
 
 
 def closed_form_steady_state(fbm, prm) -> dict:
@@ -333,8 +333,8 @@ def closed_form_steady_state(fbm, prm) -> dict:
                        "A_L > T·k_OCp·k_RANK·N_RANK); check the RANKL/RANK parameters.")
     if np.any(pos & ~(Q_OB > 0.0)):
         raise BadInput("the calibrated OBu is not positive (D_OBp·π_rep(TGFβ*) <= P_OBp); lower P_OBp_per_day.")
-    out = dict(chi=chi, OCa=OCa, OBa=OBa, TGFb=TGFb, OBp=OBp, OPG=OPG, RANKL=RANKL, OCp=OCp,
-               OCu=OCu, OBu=OBu, Q_OC=Q_OC, Q_OB=Q_OB)
+    out = {"chi": chi, "OCa": OCa, "OBa": OBa, "TGFb": TGFb, "OBp": OBp, "OPG": OPG, "RANKL": RANKL, "OCp": OCp,
+               "OCu": OCu, "OBu": OBu, "Q_OC": Q_OC, "Q_OB": Q_OB}
     return {k: np.where(pos, v, 0.0) for k, v in out.items()}
 
 

@@ -23,8 +23,15 @@ import math
 import numpy as np
 
 from taichi_bone.kernels import cells as K
-from taichi_bone.kernels.cells import (FLAG_NEGATIVE, FLAG_NONFINITE, FLAG_STIFF, RK4_NEG_ABS, RK4_NEG_REL,
-                                       RK4_REAL_STABILITY, SCHEME_CODES)
+from taichi_bone.kernels.cells import (
+    FLAG_NEGATIVE,
+    FLAG_NONFINITE,
+    FLAG_STIFF,
+    RK4_NEG_ABS,
+    RK4_NEG_REL,
+    RK4_REAL_STABILITY,
+    SCHEME_CODES,
+)
 
 from . import cells as C
 from .errors import BadInput, UnstableStep
@@ -147,7 +154,9 @@ class CellIntegrator:
 # NumPy twin of the kernel schemes
 # --------------------------------------------------------------------------------------------------
 def _patankar(num, dloss, w, floor):
-    return num / (1.0 + dloss / np.maximum(w, floor[:, None]))
+    # num / (1 + dloss/w') written as num·w'/(w' + dloss), w' = max(w, floor), exactly as the kernel
+    wf = np.maximum(w, floor[:, None])
+    return num * wf / (wf + dloss)
 
 
 def _clip(y):

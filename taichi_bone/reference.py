@@ -75,8 +75,8 @@ def solve_segments(y0, segments, rtol: float = 1e-10, atol_scale: float = 1e-12,
             Ys.append(sol.y.T)
         y = sol.y[:, -1].copy()
         t0 += seg.duration_days
-    return dict(y=y, t=np.concatenate(ts) if ts else np.empty(0),
-                Y=np.concatenate(Ys) if Ys else np.empty((0, C.N_STATE)), nfev=nfev)
+    return {"y": y, "t": np.concatenate(ts) if ts else np.empty(0),
+                "Y": np.concatenate(Ys) if Ys else np.empty((0, C.N_STATE)), "nfev": nfev}
 
 
 def reference_final(y0, prm, t_span_days: float, mu: float = 0.0, **kwargs) -> np.ndarray:

@@ -88,8 +88,8 @@ def error_table(cases=None, schemes=SCHEMES, dts=(1.0, 0.5, 0.25, 0.125), backen
                 order = math.nan
                 if prev is not None and err > 0 and prev[1] > 0 and math.isfinite(err) and math.isfinite(prev[1]):
                     order = math.log(prev[1] / err) / math.log(prev[0] / dt)
-                rows.append(dict(case=case.name, scheme=scheme, dt_day=float(dt), span_days=case.span_days,
-                                 dfbm_ref=float(dref), dfbm=dfbm, rel_error=err, order=order, status=status))
+                rows.append({"case": case.name, "scheme": scheme, "dt_day": float(dt), "span_days": case.span_days,
+                                 "dfbm_ref": float(dref), "dfbm": dfbm, "rel_error": err, "order": order, "status": status})
                 prev = (dt, err)
     return rows
 

@@ -36,7 +36,7 @@ def test_beta_dome_table_of_spec():
 def test_coefficients_follow_the_constraints():
     """Moving a constraint moves the coefficients: they are computed, not typed in."""
     bone = BoneParams(fbm_peak=0.4)
-    A, a, b = turnover.beta_dome_coefficients(bone)
+    _A, a, b = turnover.beta_dome_coefficients(bone)
     assert a / (a + b) == pytest.approx(0.4, rel=1e-12)
     assert turnover.chi_BV(0.95, bone) == pytest.approx(0.77e-4, rel=1e-12)
 
