@@ -237,11 +237,9 @@ def draw_sites(p: ScanParams, anat: Anatomy, depth: DepthLattice) -> Sites:
     n_draw = int(round(3 * (2 * box) ** 2 / p.r_min ** 2))
     pts = rng.uniform(-box, box, size=(n_draw, 2))
     y, z = pts[:, 0], pts[:, 1]
-    m, med = anat.masks(y, z)
-    in_cx = m & ~med
-    pts = pts[in_cx]
-    kept = rsa_in_order(pts, p.r_min)
-    pts = pts[kept]
+    pts = pts[rsa_in_order(pts, p.r_min)]          # RSA over the whole box, then keep the cortex:
+    m, med = anat.masks(pts[:, 0], pts[:, 1])       # no excess candidate density at the contours
+    pts = pts[m & ~med]
     n = len(pts)
     u_acc = rng.uniform(size=n)
     y, z = pts[:, 0], pts[:, 1]
