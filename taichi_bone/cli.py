@@ -19,9 +19,13 @@ EPILOG = ("Results always state the parameter preset that made them. The default
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _init(args):
+def _init(args, cfg=None):
+    """Initialise Taichi once: command-line flags win over the configuration's [run] values."""
     from . import runtime
-    return runtime.init(arch=args.arch, precision=args.precision, threads=args.threads, debug=args.debug_kernels)
+    arch = args.arch or (cfg.run.arch if cfg is not None else "cpu")
+    precision = args.precision or (cfg.run.precision if cfg is not None else "f64")
+    threads = args.threads or ((cfg.run.threads or None) if cfg is not None else None)
+    return runtime.init(arch=arch, precision=precision, threads=threads, debug=args.debug_kernels)
 
 
 def _say(args, *msg):
@@ -39,22 +43,35 @@ def _resolve(args, extra_sets=()):
 def _flag_sets(args) -> list[str]:
     sets = []
     for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
-                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"),
-                      ("scheme", "numerics.scheme"), ("dt", "numerics.dt_day"), ("dt_mech", "numerics.dt_mech_day")):
+                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap"),
+                      ("scenario", "run.scenario"), ("out", "run.out"), ("resume", "run.resume")):
         v = getattr(args, flag, None)
-        if v is not None:
+        if v is not None and v is not False:
             sets.append(f"{key}={json.dumps(v) if isinstance(v, str) else v}")
     return sets
 
 
-def _section_from(args, cfg=None):
-    """The section to simulate: --scan / run.scan (image or fbm grid) or the bundled young scan."""
+def _section_from(cfg):
+    """The section to simulate: run.scan (an image or fbm grid) or a bundled synthetic scan."""
     from . import scan
-    scan_path = getattr(args, "scan", None) or (cfg.run.scan if cfg is not None else None)
-    spacing = getattr(args, "spacing_mm", None) or (cfg.run.spacing_mm if cfg is not None else 0.8)
-    if not scan_path or scan_path in ("young", "elderly"):
-        return scan.bundled_section(scan_path or "young", spacing_mm=spacing)
-    return scan.load_section(scan_path, spacing_mm=spacing)
+    if cfg.run.scan in ("young", "elderly"):
+        return scan.bundled_section(cfg.run.scan, spacing_mm=cfg.run.spacing_mm)
+    return scan.load_section(cfg.run.scan, spacing_mm=cfg.run.spacing_mm)
+
+
+def _scenario(cfg):
+    """run.scenario (a built-in name or a TOML file), or the [scenario] table when the case file has one."""
+    from . import scenarios
+    if cfg.scenario:
+        return scenarios.Scenario.from_dict(cfg.scenario)
+    scen = scenarios.load_scenario(cfg.run.scenario)
+    if scen.name in ("baseline", "osteoporosis"):
+        scen = scen.with_duration(cfg.run.duration_years * 365.0)
+    return scen
+
+
+def _cap(cfg):
+    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
 
 
 def _write_json(path: Path, obj) -> Path:
@@ -65,21 +82,26 @@ def _write_json(path: Path, obj) -> Path:
 
 # ---------------------------------------------------------------------------------------------- commands
 def cmd_run(args):
-    from . import scenarios
+    import dataclasses
+
     from .run import preset_banner, run_case
+    if args.scenario and args.scenario.endswith(".toml"):   # a scenario file is a case file's [scenario] table
+        args.config, args.scenario = args.config or args.scenario, None
     cfg = _resolve(args, _flag_sets(args))
-    rt = _init(args)
-    scen = scenarios.load_scenario(args.scenario) if args.scenario else cfg.scenario_object()
-    if cfg.run.duration_years and args.scenario in ("baseline", "osteoporosis"):
-        scen = scen.with_duration(cfg.run.duration_years * 365.0)
-    section = _section_from(args, cfg)
-    out = Path(args.out or cfg.run.out or f"results/{scen.name}")
+    if args.scenario is not None and cfg.scenario:
+        cfg = dataclasses.replace(cfg, scenario={})   # a scenario named on the command line wins over the table
+    rt = _init(args, cfg)
+    scen = _scenario(cfg)
+    section = _section_from(cfg)
+    out = Path(args.out) if args.out else Path(cfg.run.out) / scen.name
+    # what is saved with the result reruns it: the resolved parameters plus the explicit scenario table
+    saved = dataclasses.replace(cfg, scenario=scen.to_dict(), run=dataclasses.replace(cfg.run, out=str(out)))
     _say(args, preset_banner([cfg.params]))
     _say(args, f"{scen.name}: {scen.description}; {section.mask.sum()} RVEs at {section.spacing_mm} mm; "
                f"stimulus {cfg.params.stimulus.kind}; writing {out}/")
-    summary = run_case(section, cfg.params, scen, out, progress=not args.quiet, dumps=not args.no_dumps,
-                       config_toml=cfg.to_toml(), resume=args.resume, fbm_cap=args.fbm_cap,
-                       runtime_info=rt.to_dict())
+    summary = run_case(section, cfg.params, scen, out, progress=not args.quiet,
+                       dumps=cfg.run.dump_pictures and not args.no_dumps, config_toml=saved.to_toml(),
+                       resume=cfg.run.resume, fbm_cap=_cap(cfg), runtime_info=rt.to_dict())
     n_hi = summary.get("n_rve_start_above_0.985", [0])[0]
     _say(args, f"total bone area {summary['bone_area_initial_mm2'][0]:.2f} -> {summary['bone_area_final_mm2'][0]:.2f}"
                f" mm² ({100 * summary['relative_area_change_final'][0]:+.3f} %) in {summary['wall_s']:.2f} s")
@@ -92,8 +114,8 @@ def cmd_run(args):
 def cmd_calibrate(args):
     from . import calibration
     cfg = _resolve(args, _flag_sets(args))
-    _init(args)
-    section = _section_from(args, cfg)
+    _init(args, cfg)
+    section = _section_from(cfg)
     out = Path(args.out)
     results = {}
     which = ["pth", "kappa-micro", "kappa-tissue", "lambda"] if args.what == "all" else [args.what]
@@ -101,14 +123,14 @@ def cmd_calibrate(args):
         if w == "pth":
             r = calibration.calibrate_pth(section, cfg.params, target_loss=args.target or 0.01,
                                           window_days=args.window_days or 365.0, method=args.method,
-                                          fbm_cap=args.fbm_cap)
+                                          fbm_cap=_cap(cfg))
         elif w.startswith("kappa"):
             kind = w.split("-", 1)[1]
             r = calibration.calibrate_kappa(section, cfg.params, kind=kind, target_loss=args.target or 0.018,
                                             window_days=args.window_days or 182.5, method=args.method,
-                                            fbm_cap=args.fbm_cap)
+                                            fbm_cap=_cap(cfg))
         else:
-            r = calibration.lambda_study(section, cfg.params, fbm_cap=args.fbm_cap)
+            r = calibration.lambda_study(section, cfg.params, fbm_cap=_cap(cfg))
         d = r.to_dict() if hasattr(r, "to_dict") else r
         results[w] = d
         _write_json(out / f"calibration_{w}.json", d)
@@ -124,17 +146,17 @@ def cmd_calibrate(args):
 def cmd_study(args):
     from . import studies
     cfg = _resolve(args, _flag_sets(args))
-    _init(args)
-    section = _section_from(args, cfg)
+    _init(args, cfg)
+    section = _section_from(cfg)
     out = Path(args.out)
     if args.which == "dt-mech":
-        r = studies.dt_mech_study(section, cfg.params, years=args.years or 40.0, fbm_cap=args.fbm_cap)
+        r = studies.dt_mech_study(section, cfg.params, years=args.years or 40.0, fbm_cap=_cap(cfg))
         _write_json(out / "study_dt_mech.json", r)
         for d, loss, dev in zip(r["dt_mech_day"], r["final_loss"], r["deviation_from_shortest_relative"]):
             _say(args, f"dt_mech {d:7.1f} d: {r['years']:g}-year loss {100 * loss:.3f} % "
                        f"(deviation from 250 d: {100 * dev:.2f} % of the loss)")
     else:
-        rec, sim = studies.stimulus_comparison(section, cfg.params, years=args.years or 40.0, fbm_cap=args.fbm_cap)
+        rec, sim = studies.stimulus_comparison(section, cfg.params, years=args.years or 40.0, fbm_cap=_cap(cfg))
         rel = rec.relative_area_change()
         r = {"labels": rec.labels, "times_day": rec.times_day.tolist(), "relative_area_change": rel.tolist(),
              "preset": cfg.params.preset, "sites": {}}
@@ -226,11 +248,11 @@ def cmd_generate_scan(args):
 
 
 def cmd_figures(args):
-    _init(args)
-    from . import figures
     cfg = _resolve(args, _flag_sets(args))
-    index = figures.make_all(Path(args.out), cfg.params, section=_section_from(args, cfg), years=args.years or 40.0,
-                             quick=args.quick, progress=not args.quiet)
+    _init(args, cfg)
+    from . import figures
+    index = figures.make_all(Path(args.out), cfg.params, section=_section_from(cfg), years=args.years or 40.0,
+                             quick=args.quick, fbm_cap=_cap(cfg), progress=not args.quiet)
     _say(args, f"wrote {index}")
     return 0
 
@@ -276,8 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"taichi-bone {__version__}")
     common = argparse.ArgumentParser(add_help=False)
     g = common.add_argument_group("runtime")
-    g.add_argument("--arch", choices=["cpu", "cuda", "auto"], default="cpu", help="Taichi backend (default cpu)")
-    g.add_argument("--precision", choices=["f64", "f32"], default="f64", help="kernel float precision (default f64)")
+    g.add_argument("--arch", choices=["cpu", "cuda", "auto"], default=None, help="Taichi backend (default cpu)")
+    g.add_argument("--precision", choices=["f64", "f32"], default=None, help="kernel float precision (default f64)")
     g.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     g.add_argument("--quiet", action="store_true", help="no progress bar, no messages")
     g.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -289,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one configuration value (repeatable), e.g. --set stimulus.kappa_micro_pM_per_day=20")
     c.add_argument("--preset", choices=["paper", "consistent"], default=None, help="parameter preset (default paper)")
     c.add_argument("--stimulus", choices=["none", "micro", "tissue"], default=None, help="mechanical stimulus")
-    c.add_argument("--scan", default=None, help="scan image or fbm grid (.npy/.csv/.nc); default: bundled young scan")
+    c.add_argument("--scan", default=None, help="scan image or fbm grid (.npy/.csv/.nc), or 'young'/'elderly' "
+                                                "(bundled synthetic scans; default young)")
     c.add_argument("--spacing-mm", type=float, default=None, help="model grid spacing (mm, default 0.8)")
     c.add_argument("--fbm-cap", type=float, default=None, help="cap the initial fbm (sensitivity run, e.g. 0.98)")
 
@@ -308,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last interval")
     p.add_argument("--no-dumps", action="store_true", help="do not write field PNGs and the GIF")
 
-    p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %/yr loss), kappa (1.8 % in 6 months of disuse) "
+    p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %%/yr loss), kappa (1.8 %% in 6 months of disuse) "
                                         "or run the lambda study; writes calibration_*.json.", (common, cfgp))
     p.add_argument("what", choices=["pth", "kappa-micro", "kappa-tissue", "lambda", "all"])
     p.add_argument("--out", default="results/calibration")

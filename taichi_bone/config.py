@@ -64,16 +64,16 @@ class RunOptions(_Checked):
                         doc="parameter preset applied before the case file's values")
     scenario: str = param("osteoporosis", "-", "scenario", "[P] §2.7",
                           doc="scenario name (baseline, osteoporosis, spaceflight, ...); see [scenario]")
-    scan: str = param("synthetic", "-", "scan", "[P] §2.5",
-                      doc="microradiograph / µCT slice to build the fbm section from, or 'synthetic'")
-    seed: int = param(0, "-", "seed", "[A]", lo=0, doc="seed of the synthetic scan generator")
+    scan: str = param("young", "-", "scan", "[P] §2.5",
+                      doc="scan image or fbm grid (.npy/.csv/.nc), or a bundled synthetic scan: 'young', 'elderly'")
     spacing_mm: float = param(0.8, "mm", "Δy = Δz", "[P] §2.6", lo=0.0, lo_open=True)
     out: str = param("results", "-", "output folder", "[A]", doc="folder for results.nc, series CSV and pictures")
     arch: str = param("cpu", "-", "Taichi arch", "[A]", choices=("cpu", "cuda", "auto"))
     precision: str = param("f64", "-", "float type", "[D] MODEL_SPEC §11", choices=("f64", "f32"))
     threads: int = param(0, "-", "CPU threads", "[A]", lo=0, doc="0: all cores")
     duration_years: float = param(40.0, "year", "simulated time", "[P] §3", lo=0.0, lo_open=True)
-    members: int = param(1, "-", "K", "[A]", lo=1, doc="ensemble members run side by side")
+    fbm_cap: float = param(1.0, "-", "cap on the initial fbm", "[A] MODEL_SPEC §11", lo=0.0, hi=1.0, lo_open=True,
+                           doc="1: no cap; e.g. 0.98 for the paper-preset instability sensitivity run")
     dump_pictures: bool = param(True, "-", "field PNGs", "[A]", doc="write field pictures per mechanics interval")
     resume: bool = param(False, "-", "resume", "[A]", doc="continue from the last interval written in out/")
 

@@ -26,7 +26,7 @@ import numpy as np
 from . import beam as beam_mod
 from . import cells, stimulus
 from .errors import BadInput
-from .integrators import CellIntegrator
+from .integrators import CellIntegrator, substeps_for
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import Scenario
 from .section import Section
@@ -128,7 +128,7 @@ class Simulation:
             self.beam0.append(sol)
             self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
         self.mu = np.zeros((self.K, self.n))
-        self._integrator = CellIntegrator(scheme=num.scheme)
+        self.scheme = num.scheme
         self.dt_day = num.dt_day
         self.n_substeps_done = 0
 
@@ -148,7 +148,7 @@ class Simulation:
             self.mu[k] = 0.0
         else:
             psi = sol.psi_micro_GPa if kind == "micro" else sol.psi_tissue_GPa
-            self.mu[k] = stimulus.mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
+            self.mu[k] = stimulus.stimulus_mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
 
     # ----------------------------------------------------------------------------------------- schedule
     def mechanics_times(self, k: int) -> np.ndarray:
@@ -184,7 +184,8 @@ class Simulation:
         f = {name: self.state[:, :, i].copy() for i, name in enumerate(STATE_NAMES) if name != "fbm"}
         f["fbm"] = self.state[:, :, 4].copy()
         f["mu"] = self.mu.copy()
-        f["chi_per_day"] = np.stack([cells.turnover(self.state[k], p) for k, p in enumerate(self.members)])
+        f["chi_per_day"] = np.stack([cells.turnover_rate(self.state[k], cells.pack_parameters(p))
+                                     for k, p in enumerate(self.members)])
         f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
         f["psi_tissue_GPa"] = np.stack([b.psi_tissue_GPa for b in self._last_beam])
         f["eps_xx"] = np.stack([b.eps_xx for b in self._last_beam])
@@ -227,9 +228,10 @@ class Simulation:
             if t > self.t_day + 1e-9:
                 span = t - self.t_day
                 t0 = time.perf_counter()
-                params = self._parameter_matrix()
-                nsteps = self._integrator.advance(self.state.reshape(-1, 5), self.mu.reshape(-1),
-                                                  self.member_index, params, span, self.dt_day)
+                flat = self.state.reshape(-1, 5)   # a view: the kernel updates self.state in place
+                CellIntegrator(self._parameter_matrix(), self.scheme).advance(
+                    flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat)
+                nsteps = substeps_for(span, self.dt_day)[0]
                 if self.n_substeps_done == 0:
                     compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
                 self.n_substeps_done += nsteps

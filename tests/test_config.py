@@ -73,7 +73,7 @@ def test_unknown_key_in_file_rejected(tmp_path):
     (["bone.s_f=0"], "s_f"),
     (["bone.s_f=fast"], "must be a number"),
     (["run.arch=gpu"], "arch"),
-    (["run.members=2.5"], "integer"),
+    (["run.threads=2.5"], "integer"),
     (["bone.s_f"], "no '='"),
     (["scenario.PTH_pM=[[10, 3.0], [5, 2.9]]"], "increasing"),
     (["scenario.load_factor=[[0, -0.2]]"], ">= 0"),

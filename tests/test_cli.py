@@ -1,0 +1,51 @@
+"""Every subcommand's --help, exit codes, and the thin scripts."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from taichi_bone import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMANDS = ["run", "calibrate", "study", "tables", "mechanics", "prepare", "generate-scan", "figures", "view",
+            "verify", "bench", "config"]
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_every_subcommand_has_help(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main([cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: taichi-bone " + cmd in out
+    assert len(out.splitlines()) > 3
+
+
+def test_top_level_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    out = capsys.readouterr().out
+    for cmd in COMMANDS:
+        assert cmd in out
+
+
+def test_bad_input_exits_2_with_one_sentence(tmp_path, capsys):
+    rc = cli.main(["mechanics", str(tmp_path / "missing.npy"), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("taichi-bone: error:") and "Traceback" not in err
+
+
+def test_unknown_config_key_exits_2(capsys):
+    rc = cli.main(["config", "--set", "stimulus.kapa_micro_pM_per_day=3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "kappa_micro_pM_per_day" in err
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "scripts").glob("*.py")))
+def test_scripts_run_help(script):
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / script), "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "usage:" in r.stdout
