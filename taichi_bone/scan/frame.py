@@ -124,12 +124,15 @@ def coerce_orientation(orientation, file_frame: dict | None = None):
 
 
 def estimate_orientation(mask: np.ndarray, pixel_mm: float) -> tuple[Orientation, dict]:
-    """Antero-posterior axis from the section's principal axes (MODEL_SPEC §12 step 6).
+    """Antero-posterior direction from the section's shape moments (MODEL_SPEC §12 step 6).
 
-    The AP axis is the principal axis along which the mask is most skewed (the linea aspera and
-    the rounded-prism shape put a tail on the posterior side); anterior is opposite the tail.
-    The medial side cannot be told from the outline: the image is assumed not mirrored
-    (right femur seen from proximal). Returns the Orientation and a dict of diagnostics.
+    A femoral midshaft is nearly round (pilastric index ≈ 100–110), so its second-moment principal
+    axes are ill-conditioned and can point anywhere. What marks the AP axis is the asymmetry: the
+    linea aspera and the rounded-prism outline put a tail on the posterior side. So the posterior
+    direction is the one that maximises the third central moment E[(x·d)³] of the mask (scanned
+    over 720 directions); anterior is opposite. The medial side cannot be told from the outline:
+    the image is assumed not mirrored (right femur seen from proximal). Returns the Orientation
+    and diagnostics (normalised skewness along AP, principal-axis ratio, reliability flag).
     """
     rr, cc = np.nonzero(mask)
     step = max(1, rr.size // 400_000)
@@ -137,17 +140,22 @@ def estimate_orientation(mask: np.ndarray, pixel_mm: float) -> tuple[Orientation
     v = -rr[::step].astype(np.float64) * pixel_mm
     x = np.stack([u - u.mean(), v - v.mean()])
     cov = x @ x.T / x.shape[1]
-    w, vec = np.linalg.eigh(cov)
-    skews = []
-    for k in range(2):
-        p = vec[:, k] @ x
-        skews.append(float(np.mean(p ** 3) / np.mean(p ** 2) ** 1.5))
-    k = int(np.argmax(np.abs(skews)))
-    ant = -np.sign(skews[k]) * vec[:, k] if skews[k] != 0 else vec[:, k]
+    w = np.linalg.eigvalsh(cov)
+    # third-moment tensor: E[(x·d)^3] = a cos^3 + 3b cos^2 sin + 3c cos sin^2 + d sin^3
+    m30, m21 = np.mean(x[0] ** 3), np.mean(x[0] ** 2 * x[1])
+    m12, m03 = np.mean(x[0] * x[1] ** 2), np.mean(x[1] ** 3)
+    phi = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    c, s_ = np.cos(phi), np.sin(phi)
+    m3 = m30 * c ** 3 + 3 * m21 * c ** 2 * s_ + 3 * m12 * c * s_ ** 2 + m03 * s_ ** 3
+    k = int(np.argmax(m3))
+    post = np.array([c[k], s_[k]])
+    sd = np.sqrt(post @ cov @ post)
+    skew = float(m3[k] / sd ** 3)
+    ant = -post
     lat = np.array([ant[1], -ant[0]])  # no mirror: lateral is anterior rotated by -90°
     o = Orientation.from_matrix(np.array([lat, ant]), "estimated")
-    diag = {"skewness_ap": abs(skews[k]), "skewness_other": abs(skews[1 - k]),
-            "reliable": bool(abs(skews[k]) > 0.05), "medial_side": "assumed (image not mirrored)"}
+    diag = {"skewness_ap": skew, "principal_axis_ratio": float(np.sqrt(w[1] / w[0])),
+            "reliable": bool(skew > 0.05), "medial_side": "assumed (image not mirrored)"}
     return o, diag
 
 

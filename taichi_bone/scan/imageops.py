@@ -102,7 +102,7 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     return ~outside
 
 
-def largest_component(bone: np.ndarray, pixel_mm: float, min_area_mm2: float = 5.0,
+def largest_component(bone: np.ndarray, pixel_mm: float, min_area_mm2: float = 1.0,
                       similar_ratio: float = 0.5) -> np.ndarray:
     """The largest 8-connected bone component.
 

@@ -82,6 +82,8 @@ def binarise(img: np.ndarray, threshold="otsu", bone_bright: bool = True, mask: 
     ``threshold``: 'otsu' (256-bin Otsu; with ``mask`` it is computed inside the mask), a number
     (bone = value >= level, in the image's units) or 'binary' (image already two-valued).
     """
+    if isinstance(threshold, str) and threshold not in ("otsu", "binary"):
+        raise BadInput(f"threshold {threshold!r} not understood; use 'otsu', 'binary' or a grey level")
     if img.dtype == bool:
         return (img if bone_bright else ~img).copy(), None
     v = img if bone_bright else -img
@@ -181,8 +183,9 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
             raise BadInput("the user mask is empty; give the sub-periosteal region as True")
     else:
         m = imageops.periosteal_mask(bone0, h, closing_mm)
-    if threshold == "otsu" and img.dtype != bool:
-        bone, t = binarise(img, "otsu", bone_bright, mask=m)
+    inside = img[m] if img.dtype != bool else None
+    if threshold == "otsu" and inside is not None and inside.max() > inside.min():
+        bone, t = binarise(img, "otsu", bone_bright, mask=m)   # second Otsu inside M (SCAN_RECIPE §7)
     else:
         bone, t = bone0, t0
     bone &= m
@@ -287,3 +290,25 @@ def bundled_section(preset: str = "young", spacing_mm: float = 0.8) -> Section:
     s = _BUNDLED_CACHE[key]
     return Section(fbm=s.fbm.copy(), spacing_mm=s.spacing_mm, y0_mm=s.y0_mm, z0_mm=s.z0_mm,
                    meta=json.loads(json.dumps(s.meta)))
+
+
+def save_fbm_png(section: Section, path, title: str | None = None) -> Path:
+    """Plot a Section's fbm in the model frame (z lateral → right, y anterior ↑), like P Fig. 5(c)."""
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    ny, nz = section.shape
+    s = section.spacing_mm
+    ext = (section.z0_mm - s / 2, section.z0_mm + (nz - 0.5) * s, section.y0_mm - s / 2, section.y0_mm + (ny - 0.5) * s)
+    fig, ax = plt.subplots(figsize=(5.2, 5.2), dpi=110)
+    im = ax.imshow(section.fbm, origin="lower", extent=ext, cmap="jet", vmin=0.0, vmax=1.0, interpolation="nearest")
+    ax.set_xlabel("z (mm), medio-lateral, + lateral")
+    ax.set_ylabel("y (mm), antero-posterior, + anterior")
+    ax.set_title(title or f"fbm on the {s:g} mm grid")
+    fig.colorbar(im, ax=ax, fraction=0.046, label="fbm")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
