@@ -173,30 +173,26 @@ def cmd_tables(args):
     from . import cells, micromechanics
     from .params import preset
     p = preset(args.preset)
+    if args.points < 101:
+        from .errors import BadInput
+        raise BadInput(f"--points must be at least 101 (got {args.points}) for a uniform fbm grid from 0 to 1")
     f = np.linspace(0.0, 1.0, args.points)
-    mm = micromechanics.tabulate(f, p.micro)
-    inner = (f > 0) & (f < 1)
-    ss = cells.steady_state_table(f[inner], p)
+    # at fbm = 0 and 1 the turnover dome vanishes and so do all cells (the closed form gives exact zeros)
+    table = {"fbm": f, **micromechanics.tabulate(f, p.micro), **cells.steady_state_table(f, p)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = ["fbm", "C1111_GPa", "C1122_GPa", "C1133_GPa", "W_micro_GPa", "chi_per_day", "OCu_pM", "OBu_pM",
             "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "TGFb_pM", "RANKL_pM", "OPG_pM"]
-    table = {"fbm": f, **{k: np.asarray(v) for k, v in mm.items()}}
-    for k, v in ss.items():
-        full = np.full(f.shape, np.nan)
-        full[inner] = v
-        table[k] = full
-        if k == "chi_per_day":   # the dome vanishes at 0 and 1 [P §2.3]; the cells' steady state is 0 there
-            table[k][~inner] = 0.0
     with open(out / "tables.csv", "w") as fh:
         fh.write(",".join(cols) + "\n")
         for i in range(f.size):
             fh.write(",".join(f"{table[c][i]:.10g}" for c in cols) + "\n")
     from . import plots
     png = plots.fig4(table, out / "tables.png", caption=f"steady state and micromechanics, preset {p.preset}")
-    fac = cells.recalibration_factors(p)
+    fac = cells.recalibration_factors(p.cells, p.bone, p.hormones.PTH_normal_pM)
     _say(args, f"wrote {out / 'tables.csv'} ({f.size} rows) and {png}")
-    _say(args, "Appendix B factors (computed): " + ", ".join(f"{k} = {v:.6g}" for k, v in fac.items()))
+    _say(args, f"Appendix B factors (computed from the old model's steady state at fbm = {p.bone.fbm_calibration:g}): "
+               f"beta = {fac.beta:.6g}, gamma = {fac.gamma:.6g}, delta = {fac.delta:.6g}")
     return 0
 
 

@@ -211,8 +211,12 @@ def draw_map(ax, section: Section, grid, *, name: str = "", vmin: float | None =
 
 def render_map(path, section: Section, grid, *, name: str = "", title: str = "", caption: str = "",
                **kw) -> Path:
-    """One map (see :func:`draw_map`) as a fixed-size PNG; returns its path."""
-    fig = new_figure()
+    """One map (see :func:`draw_map`) as a fixed-size PNG; returns its path.
+
+    A fixed layout (no constrained layout, which took half the rendering time) keeps per-interval dumps cheap.
+    """
+    fig = new_figure(layout=None)
+    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
     ax = fig.add_subplot()
     draw_map(ax, section, grid, name=name, **kw)
     if title:

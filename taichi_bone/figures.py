@@ -54,13 +54,7 @@ def make_all(out: Path, params: ModelParams, section: Section, years: float = 40
 
     # Fig. 4: turnover dome, OCu and OBu (and C1111) over fbm
     f = np.linspace(0.0, 1.0, 101)
-    inner = (f > 0) & (f < 1)
-    table = {"fbm": f, **micromechanics.tabulate(f, params.micro)}
-    for k, v in cells.steady_state_table(f[inner], params).items():
-        if k != "fbm":
-            col = np.zeros_like(f) if k == "chi_per_day" else np.full_like(f, np.nan)
-            col[inner] = v
-            table[k] = col
+    table = {"fbm": f, **micromechanics.tabulate(f, params.micro), **cells.steady_state_table(f, params)}
     entries.append((plots.fig4(table, out / "fig4_turnover.png",
                                caption=f"Fig. 4: turnover chi_BV(fbm), OCu and OBu at steady state; preset "
                                        f"'{params.preset}', {params.bone.dome} dome"),
