@@ -12,6 +12,21 @@ from taichi_bone.scan.loader import load_fbm_grid, load_image, save_section
 from taichi_bone.scan.pipeline import Stages, bundled_scan_path, bundled_section, load_section, prepare
 from taichi_bone.scan.presets import GENERATOR_VERSION, PRESETS, ScanParams, scan_preset
 
-__all__ = ["Orientation", "SyntheticScan", "generate", "generate_scan", "load_fbm_grid", "load_image",
-           "save_section", "Stages", "bundled_scan_path", "bundled_section", "load_section", "prepare",
-           "GENERATOR_VERSION", "PRESETS", "ScanParams", "scan_preset"]
+__all__ = [
+           "GENERATOR_VERSION",
+           "PRESETS",
+           "Orientation",
+           "ScanParams",
+           "Stages",
+           "SyntheticScan",
+           "bundled_scan_path",
+           "bundled_section",
+           "generate",
+           "generate_scan",
+           "load_fbm_grid",
+           "load_image",
+           "load_section",
+           "prepare",
+           "save_section",
+           "scan_preset",
+]

@@ -59,13 +59,13 @@ class Orientation:
         return rot @ np.diag([-1.0 if self.mirror else 1.0, 1.0])
 
     @classmethod
-    def from_matrix(cls, t: np.ndarray, source: str) -> "Orientation":
+    def from_matrix(cls, t: np.ndarray, source: str) -> Orientation:
         mirror = bool(np.linalg.det(t) < 0)
         r = t @ np.diag([-1.0 if mirror else 1.0, 1.0])
         return cls(rotation_deg=float(np.rad2deg(np.arctan2(r[1, 0], r[0, 0]))), mirror=mirror, source=source)
 
     @classmethod
-    def from_directions(cls, anterior="up", medial="left", source: str = "given") -> "Orientation":
+    def from_directions(cls, anterior="up", medial="left", source: str = "given") -> Orientation:
         """From the image direction of the anterior side and of the medial side."""
         a = _unit(anterior, "anterior")
         m = _unit(medial, "medial")

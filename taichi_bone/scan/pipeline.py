@@ -16,9 +16,21 @@ from scipy import ndimage
 
 from taichi_bone.errors import BadInput
 from taichi_bone.scan import imageops
-from taichi_bone.scan.frame import Orientation, coerce_orientation, estimate_orientation, frame_meta, node_grid
-from taichi_bone.scan.loader import (GRID_SUFFIXES, check_pixel_um, load_fbm_grid, load_image, save_section,
-                                     to_grey)
+from taichi_bone.scan.frame import (
+    Orientation,
+    coerce_orientation,
+    estimate_orientation,
+    frame_meta,
+    node_grid,
+)
+from taichi_bone.scan.loader import (
+    GRID_SUFFIXES,
+    check_pixel_um,
+    load_fbm_grid,
+    load_image,
+    save_section,
+    to_grey,
+)
 from taichi_bone.section import Section
 
 SECTION_WIDTH_MM = (15.0, 50.0)
@@ -267,7 +279,7 @@ def bundled_scan_path(preset: str = "young") -> Path:
     from taichi_bone.scan.presets import PRESETS
     if preset not in PRESETS:
         raise BadInput(f"no bundled scan {preset!r}; choose one of {', '.join(PRESETS)}")
-    import taichi_bone.assets as assets
+    from taichi_bone import assets
     p = Path(assets.__file__).parent / f"{preset}.png"
     if not p.is_file():
         raise BadInput(f"the bundled scan {p} is missing; regenerate it with scripts/make_assets.py")
