@@ -88,6 +88,9 @@ class Stages:
         return paths
 
 
+#: fbm values this close to 0 or 1 are disk-sum round-off and are snapped to 0 or 1 (see prepare()).
+FBM_ROUNDOFF = 2e-6
+
 def binarise(img: np.ndarray, threshold="otsu", bone_bright: bool = True, mask: np.ndarray | None = None):
     """Bone mask from a grey image (MODEL_SPEC §12 step 2). Returns (bone (H, W) bool, level or None).
 
@@ -244,6 +247,15 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
     else:
         fpix = None
         grid[inside] = imageops.fbm_at_points(bone, m, h, rows[inside], cols[inside], radius_mm)
+    # Round-off floor: the float32 FFT disk sums leave |error| ~ 5e-7 in fbm (deep marrow reads 1e-8..1e-6
+    # instead of 0). One bone pixel in the 2 mm disk is already >= 7.9e-6 at 5 um pixels, so values within
+    # FBM_ROUNDOFF of 0 or 1 are round-off, not bone or pores, and are snapped to exactly 0 or 1. This
+    # matters for the model: the steady state is linearly unstable for fbm below ~1e-3 (paper preset;
+    # below ~1e-5 even with s_f = 1), so spurious 1e-8 values would grow to ~5e-4 over decades.
+    vals = grid[inside]
+    vals[vals < FBM_ROUNDOFF] = 0.0
+    vals[vals > 1.0 - FBM_ROUNDOFF] = 1.0
+    grid[inside] = vals
     meta = {"source": info["source"], "pixel_um": hum, "pixel_source": info["pixel_source"],
             "threshold": None if t is None else float(t), "threshold_method": str(threshold),
             "mask_pixels": int(m.sum()), "mask_area_mm2": float(m.sum() * h * h), "section_width_mm": float(width),
