@@ -22,3 +22,10 @@ def test_ci_runs_the_readme_commands_verbatim():
     ci = (ROOT / ".ci" / "run").read_text()
     for cmd in _blocks()[:2]:
         assert cmd.strip() in ci, cmd
+
+
+def test_readme_parameter_table_is_generated_from_the_dataclasses(tmp_path):
+    from taichi_bone import config
+    copy = tmp_path / "README.md"
+    copy.write_text((ROOT / "README.md").read_text())
+    assert config.update_readme_table(copy) is False, "README parameter table is stale: run config.update_readme_table"
