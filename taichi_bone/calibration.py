@@ -57,36 +57,46 @@ def _area_loss(record, t_day: float) -> np.ndarray:
 
 
 def batched_root(evaluate: Callable[[np.ndarray], np.ndarray], target: float, candidates: np.ndarray,
-                 xtol: float, rtol: float = 0.0, max_rounds: int = 20, per_round: int = 8):
-    """Find x with evaluate(x) = target for a monotone increasing function, K candidates per round.
+                 xtol: float, rtol: float = 0.0, max_rounds: int = 12, per_round: int = 6):
+    """Find x with evaluate(x) = target for a monotone increasing function, a batch of candidates per round.
 
-    Returns ``(x, rounds, history)``. The final value is the linear interpolant inside the last bracket.
+    Round 1 evaluates ``candidates`` (a coarse grid). Every later round predicts the root by monotone
+    (PCHIP) inverse interpolation through all points so far and evaluates ``per_round`` candidates
+    clustered around the prediction, with a spread set by how much the linear and PCHIP predictions
+    disagree, so the bracket shrinks by orders of magnitude per round. Stops when the bracket is narrower
+    than ``max(xtol, rtol*|x|)``.
+
+    Returns ``(x, rounds, history)``: the root (inverse interpolation inside the final bracket), the number
+    of rounds (ensemble runs) and every ``(x, f(x))`` evaluated.
     """
+    from scipy.interpolate import PchipInterpolator
+
     xs = np.sort(np.asarray(candidates, float))
     history: list[tuple[float, float]] = []
     rounds = 0
-    lo = hi = None
-    while rounds < max_rounds:
+    while True:
         ys = np.asarray(evaluate(xs), float)
         rounds += 1
         history += list(zip(xs.tolist(), ys.tolist()))
-        pts = sorted(set(history))
-        px = np.array([p[0] for p in pts])
-        py = np.array([p[1] for p in pts])
-        above = np.nonzero(py >= target)[0]
-        below = np.nonzero(py < target)[0]
+        px, py = (np.array(v) for v in zip(*sorted(set(history))))
+        above, below = np.nonzero(py >= target)[0], np.nonzero(py < target)[0]
         if above.size == 0 or below.size == 0:
             raise BadInput(f"the calibration target {target:g} is not bracketed by the candidates "
                            f"[{px.min():.6g}, {px.max():.6g}] (achieved {py.min():.4g} to {py.max():.4g}); "
                            "widen the search range")
-        hi_i = above[np.argmin(px[above])]
-        lo_i = below[np.argmax(px[below])]
-        lo, hi = (px[lo_i], py[lo_i]), (px[hi_i], py[hi_i])
-        if hi[0] - lo[0] <= max(xtol, rtol * abs(hi[0])):
-            break
-        xs = np.linspace(lo[0], hi[0], per_round + 2)[1:-1]
-    x = lo[0] + (target - lo[1]) * (hi[0] - lo[0]) / (hi[1] - lo[1])
-    return float(x), rounds, history
+        i_hi, i_lo = above[np.argmin(px[above])], below[np.argmax(px[below])]
+        (x_lo, y_lo), (x_hi, y_hi) = (px[i_lo], py[i_lo]), (px[i_hi], py[i_hi])
+        x_lin = x_lo + (target - y_lo) * (x_hi - x_lo) / (y_hi - y_lo)
+        width = x_hi - x_lo
+        if width <= max(xtol, rtol * abs(x_lin)) or rounds >= max_rounds:
+            return float(x_lin), rounds, history
+        x_hat = x_lin
+        inc = np.all(np.diff(py) > 0)
+        if inc and px.size >= 3:
+            x_hat = float(np.clip(PchipInterpolator(py, px)(target), x_lo, x_hi))
+        spread = max(2.0 * abs(x_hat - x_lin), xtol, rtol * abs(x_hat), 1e-3 * width)
+        xs = np.clip(x_hat + spread * np.linspace(-1.0, 1.0, per_round), x_lo + 1e-3 * width, x_hi - 1e-3 * width)
+        xs = np.unique(xs)
 
 
 def _sequential_root(evaluate1: Callable[[float], float], target: float, lo: float, hi: float, xtol: float,
@@ -111,7 +121,7 @@ def _run_losses(section: Section, members: list[ModelParams], scenario: Scenario
 
 
 def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.01, window_days: float = YEAR,
-                  xtol_pM: float = 2e-5, method: str = "batched", per_round: int = 8,
+                  xtol_pM: float = 2e-5, method: str = "batched", per_round: int = 6,
                   search_excess_pM: Sequence[float] = (1e-3, 300.0), fbm_cap: float | None = None
                   ) -> CalibrationResult:
     """Fit P_PTH^OP so that the total bone area falls by ``target_loss`` over ``window_days``,
@@ -143,7 +153,7 @@ def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.
 
 def calibrate_kappa(section: Section, params: ModelParams, kind: str = "micro", target_loss: float = 0.018,
                     window_days: float = HALF_YEAR, load_factor: float = 0.2, rtol: float = 1e-4,
-                    method: str = "batched", per_round: int = 8, search_pM_per_day: Sequence[float] = (0.1, 1e7),
+                    method: str = "batched", per_round: int = 6, search_pM_per_day: Sequence[float] = (0.1, 1e7),
                     fbm_cap: float | None = None) -> CalibrationResult:
     """Fit κ of the ``kind`` stimulus so that ``window_days`` at ``load_factor`` loads lose ``target_loss``
     of the total bone area (MODEL_SPEC §10.1: 1.8 % in 6 months at 0.2 loads)."""
@@ -178,7 +188,7 @@ def _fit(name, unit, evaluate, target, offset, search, xtol, method, per_round, 
     lo, hi = search
     if method == "batched":
         # First round log-spaced over the whole search range, later rounds uniform inside the bracket.
-        cands = offset + np.geomspace(lo, hi, max(per_round, 12))
+        cands = offset + np.geomspace(lo, hi, 12)
         x, rounds, hist = batched_root(evaluate, target, cands, xtol=xtol, rtol=relative_tol, per_round=per_round)
         evaluations = len(hist)
     elif method == "sequential":

@@ -237,43 +237,17 @@ def parse_set(item: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
-def _validate_schedule(name: str, value: Any, lo: float, lo_open: bool) -> list:
-    if not isinstance(value, list) or not value:
-        raise BadInput(f"scenario.{name} must be a non-empty list of [t_start_day, value] pairs, got {value!r}")
-    out, last_t = [], -math.inf
-    for pair in value:
-        if (not isinstance(pair, list) or len(pair) != 2
-                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in pair)):
-            raise BadInput(f"scenario.{name}: entry {pair!r} is not a [t_start_day, value] pair of numbers")
-        t, v = float(pair[0]), float(pair[1])
-        if not (math.isfinite(t) and math.isfinite(v)):
-            raise BadInput(f"scenario.{name}: entry {pair!r} is not finite; give finite numbers")
-        if t < 0 or t <= last_t:
-            raise BadInput(f"scenario.{name}: start times must be >= 0 and strictly increasing, got {t} after "
-                           f"{last_t}; sort the pairs by time")
-        if v < lo or (lo_open and v == lo):
-            rel = ">" if lo_open else ">="
-            raise BadInput(f"scenario.{name}: value {v} at t = {t} day must be {rel} {lo}")
-        out.append([t, v])
-        last_t = t
-    return out
-
-
 def validate_scenario(table: dict) -> dict:
-    """Check the known keys of a ``[scenario]`` table (see :data:`SCENARIO_KEYS`); others pass through."""
-    out = dict(table)
-    if "name" in out and not isinstance(out["name"], str):
-        raise BadInput(f"scenario.name must be a string, got {out['name']!r}")
-    if "duration_days" in out:
-        d = out["duration_days"]
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (math.isfinite(d) and d > 0):
-            raise BadInput(f"scenario.duration_days must be a positive number of days, got {d!r}")
-        out["duration_days"] = float(d)
-    if "PTH_pM" in out:
-        out["PTH_pM"] = _validate_schedule("PTH_pM", out["PTH_pM"], 0.0, True)
-    if "load_factor" in out:
-        out["load_factor"] = _validate_schedule("load_factor", out["load_factor"], 0.0, False)
-    return out
+    """Validate a ``[scenario]`` table by building the :class:`~taichi_bone.scenarios.Scenario` it describes
+    (one set of rules: unknown keys, schedules, symbols ``"normal"``/``"osteoporosis"`` for PTH)."""
+    from .scenarios import Scenario
+    if not table:
+        return {}
+    t = dict(table)
+    t.setdefault("name", "custom")
+    if "duration_days" not in t:
+        raise BadInput("the [scenario] table needs duration_days (the simulated time in days)")
+    return Scenario.from_dict(t).to_dict()
 
 
 def _read_file(file) -> dict:

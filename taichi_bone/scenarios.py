@@ -42,7 +42,7 @@ def _check_schedule(name: str, pieces, numeric_ok=True, symbols=()) -> tuple:
     if times[0] != 0.0:
         raise BadInput(f"scenario schedule {name!r} must start at t = 0 (got {times[0]} days)")
     if any(b <= a for a, b in zip(times, times[1:])):
-        raise BadInput(f"scenario schedule {name!r}: start times must increase strictly, got {times}")
+        raise BadInput(f"scenario schedule {name!r}: start times must be strictly increasing, got {times}; sort the pieces by time")
     return tuple(out)
 
 

@@ -75,8 +75,8 @@ def test_unknown_key_in_file_rejected(tmp_path):
     (["run.arch=gpu"], "arch"),
     (["run.threads=2.5"], "integer"),
     (["bone.s_f"], "no '='"),
-    (["scenario.PTH_pM=[[10, 3.0], [5, 2.9]]"], "increasing"),
-    (["scenario.load_factor=[[0, -0.2]]"], ">= 0"),
+    (["scenario.duration_days=100", "scenario.PTH_pM=[[0, 3.0], [10, 3.0], [5, 2.9]]"], "increasing"),
+    (["scenario.duration_days=100", "scenario.load_factor=[[0, -0.2]]"], ">= 0"),
     (["scenario.duration_days=-3"], "positive"),
 ])
 def test_bad_values_rejected(sets, match):
@@ -86,7 +86,8 @@ def test_bad_values_rejected(sets, match):
 
 def test_set_values_are_toml_scalars():
     cfg = config.resolve(sets=["bone.s_f=3", "stimulus.kind=tissue", 'run.out="a b"', "run.resume=true",
-                               "scenario.load_factor=[[0, 0.2], [182.5, 1]]", "scenario.name=spaceflight"])
+                               "scenario.load_factor=[[0, 0.2], [182.5, 1]]", "scenario.name=spaceflight",
+                               "scenario.duration_days=365"])
     assert cfg.params.bone.s_f == 3.0 and isinstance(cfg.params.bone.s_f, float)
     assert cfg.params.stimulus.kind == "tissue" and cfg.run.out == "a b" and cfg.run.resume is True
     assert cfg.scenario["load_factor"] == [[0.0, 0.2], [182.5, 1.0]]
@@ -96,7 +97,8 @@ def test_set_values_are_toml_scalars():
 def test_round_trip_of_a_saved_configuration(tmp_path):
     cfg = config.resolve(sets=["preset=consistent", "bone.s_f=2.5", "cells.D_OCp_per_day=2.2000000000000003",
                                "micro.hill_quadrature_points=32", "run.out=\"out dir/ü\"",
-                               "scenario.PTH_pM=[[0, 2.954], [3650, 2.907]]", "scenario.note=\"free \\\"text\\\"\""])
+                               "scenario.PTH_pM=[[0, 2.954], [3650, 2.907]]", "scenario.duration_days=7300",
+                               "scenario.description=\"free \\\"text\\\"\""])
     path = cfg.write(tmp_path / "resolved.toml")
     back = config.resolve(path)
     assert back == cfg
