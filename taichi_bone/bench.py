@@ -1,0 +1,750 @@
+"""Performance benchmarks measured side by side on the same work (issue 7; MODEL_SPEC §11 numerics).
+
+:func:`run_all` measures, in one run:
+
+* ``sim``: the 40-year osteoporosis run with micro-SED feedback on the bundled young scan at 0.8 mm, in a
+  fresh subprocess with the offline cache disabled (wall time including every JIT compilation; the compile
+  time is ``cold − warm`` for the same run repeated in that process, the cell kernel's part is its first
+  launch minus the same launch warm);
+* ``precision``: the same run at the other precision (f32 against f64) in a subprocess (Taichi can be
+  initialised once per process), with the relative difference of the 40-year area loss;
+* ``grid``: the same scenario at 0.8, 0.4, 0.2 and 0.1 mm with the simulated years scaled so that every
+  grid does the same number of RVE-years (cost per RVE-year should stay flat);
+* ``calibration``: the batched P_PTH^OP calibration (ensemble of candidates per launch) against the
+  sequential one (Brent), same target and tolerance;
+* ``kernel``: the integrator kernel alone, RVE-substeps per second for 1e3 ... 1e6 RVEs;
+* ``baselines``: the same work (every RVE of the 0.8 mm grid advanced one year at osteoporotic PTH) with the
+  kernel, the vectorised NumPy twin (:func:`taichi_bone.integrators.advance_numpy`) and a SciPy ``solve_ivp``
+  per-RVE loop (run on a subset and scaled), errors against a tight Radau reference and the speed ratio at
+  equal accuracy;
+* ``peak``: the machine's float64 peak (NumPy matmul, Taichi FMA/div/exp/log throughput kernels) and the
+  kernel's distance from it, using the operation count of :data:`FLOPS_PER_SUBSTEP` (docs/benchmarks.md).
+
+Every row records arch, precision, threads, grid / n_rve, substep, compile time separately from run time,
+and the git commit. ``quick=True`` runs a reduced version in seconds (tests).
+"""
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import taichi as ti
+
+from . import runtime
+from .errors import BadInput
+
+GROUPS = ("sim", "precision", "grid", "calibration", "kernel", "baselines", "peak")
+
+#: Operations per RVE-substep of the default scheme (mprk22) for an RVE with 0 < fbm < 1, counted by hand in
+#: ``kernels/cells.py`` (docs/benchmarks.md gives the line-by-line count): two ``prod_dest`` evaluations
+#: (each 42 mul, 25 add/sub, 11 div, 2 log, 1 exp, ``sources`` and the beta dome included) and the two
+#: Patankar stages (30 mul, 30 add, 10 div). Comparisons, min/max and the finiteness checks are not counted.
+FLOPS_PER_SUBSTEP = {"mul": 114, "add": 80, "div": 32, "log": 4, "exp": 2}
+
+_REF_RTOL = 1e-10           # the tight Radau reference of taichi_bone.reference
+_DAYS_PER_YEAR = 365.0
+
+
+# ================================================================================================ helpers
+def _median(xs):
+    return float(statistics.median(xs))
+
+
+def git_commit() -> str:
+    """``git rev-parse HEAD`` of the package checkout (``+dirty`` if tracked files differ); ``unknown`` otherwise."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=10, check=False).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10, check=False).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (head or "unknown") + ("+dirty" if dirty and head else "")
+
+
+def machine_info() -> dict:
+    """CPU model (from /proc/cpuinfo), core and thread counts, load and library versions."""
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    flags = ""
+    try:
+        txt = Path("/proc/cpuinfo").read_text()
+        fl = next((ln.split(":", 1)[1].split() for ln in txt.splitlines() if ln.startswith("flags")), [])
+        flags = " ".join(f for f in ("avx", "avx2", "fma", "avx512f") if f in fl)
+    except (OSError, StopIteration):
+        pass
+    import scipy
+    return {"cpu_model": model, "cpu_simd": flags, "logical_cpus": os.cpu_count(),
+            "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+            "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "platform": platform.platform()}
+
+
+def _env() -> dict:
+    info = runtime.current()
+    threads = info.threads if info.threads is not None else (os.cpu_count() or 1)
+    return {"arch": info.arch, "precision": info.precision, "threads": int(threads),
+            "taichi": info.taichi_version}
+
+
+def _row(env: dict, commit: str, group: str, case: str, *, n_rve: int | None, spacing_mm: float | None,
+         dt_day: float | None, n_substeps: int | None, compile_s: float, run_s: float, metric: str,
+         value: float, unit: str, note: str = "", **extra) -> dict:
+    return {"group": group, "case": case, "arch": env["arch"], "precision": env["precision"],
+            "threads": env["threads"], "spacing_mm": spacing_mm, "n_rve": n_rve, "dt_day": dt_day,
+            "n_substeps": n_substeps, "compile_s": float(compile_s), "run_s": float(run_s), "metric": metric,
+            "value": float(value), "unit": unit, "note": note, "commit": commit, "extra": extra}
+
+
+def _sync():
+    ti.sync()
+
+
+# ================================================================================================ simulation
+def _osteoporosis_run(spacing_mm: float, years: float, preset: str = "paper") -> dict:
+    """Build and run the osteoporosis scenario with micro feedback; times setup and run separately."""
+    from . import params as P
+    from .scan import bundled_section
+    from .scenarios import osteoporosis
+    from .simulation import Simulation
+    t0 = time.perf_counter()
+    section = bundled_section("young", spacing_mm=spacing_mm)
+    t_section = time.perf_counter() - t0
+    p = P.preset(preset).with_values(stimulus={"kind": "micro"})
+    t0 = time.perf_counter()
+    sim = Simulation(section, [p], osteoporosis(years))
+    t_setup = time.perf_counter() - t0
+    rec = sim.run()
+    fbm0 = sim.fbm0
+    return {"section_s": t_section, "setup_s": t_setup, "run_s": rec.wall_s, "first_launch_s": rec.compile_s,
+            "wall_s": t_setup + rec.wall_s, "n_rve": int(rec.n_rve), "n_substeps": int(rec.n_substeps),
+            "dt_day": float(p.numerics.dt_day), "years": float(years), "spacing_mm": float(spacing_mm),
+            "loss": float(-rec.relative_area_change()[0, -1]),
+            "active_fraction": float(np.mean((fbm0 > 0.0) & (fbm0 < 1.0)))}
+
+
+def _child_sim(spec: dict) -> dict:
+    """In a fresh process: the run cold (every kernel compiled on first use), then warm."""
+    cold = _osteoporosis_run(spec["spacing_mm"], spec["years"])
+    out = {"cold": cold}
+    if spec.get("repeat", True):
+        out["warm"] = _osteoporosis_run(spec["spacing_mm"], spec["years"])
+    return out
+
+
+def run_child(task: str, spec: dict, arch: str, precision: str, threads: int | None, timeout_s: float = 900.0
+              ) -> dict:
+    """Run one benchmark task in a fresh Python process (own ``ti.init``, offline cache disabled)."""
+    payload = json.dumps({"task": task, "spec": spec, "arch": arch, "precision": precision, "threads": threads})
+    env = dict(os.environ)
+    env.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    env.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "taichi_bone.bench", "--child", payload], capture_output=True,
+                          text=True, timeout=timeout_s, env=env, check=False)
+    wall = time.perf_counter() - t0
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"benchmark subprocess {task!r} ({arch}, {precision}) failed with code {proc.returncode}: "
+                           f"{proc.stderr.strip()[-2000:]}")
+    res = json.loads(lines[-1])
+    res["process_wall_s"] = wall
+    return res
+
+
+def _child_main(argv) -> int:
+    if len(argv) != 2 or argv[0] != "--child":
+        print("usage: python -m taichi_bone.bench --child JSON", file=sys.stderr)
+        return 2
+    job = json.loads(argv[1])
+    t0 = time.perf_counter()
+    runtime.init(arch=job["arch"], precision=job["precision"], threads=job["threads"], offline_cache=False)
+    t_init = time.perf_counter() - t0
+    if job["task"] != "sim":
+        print(f"unknown child task {job['task']!r}", file=sys.stderr)
+        return 2
+    out = _child_sim(job["spec"])
+    out["init_s"] = t_init
+    out["env"] = _env()
+    print(json.dumps(out))
+    return 0
+
+
+def bench_sim(env, commit, quick: bool) -> tuple[list, dict]:
+    """The 40-year osteoporosis run on the 0.8 mm grid, cold in a fresh process (compilation included)."""
+    years = 1.0 if quick else 40.0
+    res = run_child("sim", {"spacing_mm": 0.8, "years": years, "repeat": True}, env["arch"], env["precision"],
+                    env["threads"] if runtime.current().threads is not None else None)
+    cold, warm = res["cold"], res["warm"]
+    compile_all = max(cold["wall_s"] - warm["wall_s"], 0.0)
+    compile_cell = max(cold["first_launch_s"] - warm["first_launch_s"], 0.0)
+    rows = [
+        _row(env, commit, "sim", f"osteoporosis {years:g} y, micro feedback, cold (fresh process, no offline cache)",
+             n_rve=cold["n_rve"], spacing_mm=0.8, dt_day=cold["dt_day"], n_substeps=cold["n_substeps"],
+             compile_s=compile_all, run_s=cold["wall_s"] - compile_all, metric="wall incl. compile",
+             value=cold["wall_s"], unit="s",
+             note=f"setup+run; section prep {cold['section_s']:.2f} s and Taichi init {res['init_s']:.2f} s not "
+                  f"included; cell-kernel compile {compile_cell:.2f} s", years=years, loss=cold["loss"],
+             cell_kernel_compile_s=compile_cell, section_s=cold["section_s"], init_s=res["init_s"],
+             process_wall_s=res["process_wall_s"]),
+        _row(env, commit, "sim", f"osteoporosis {years:g} y, micro feedback, warm (same process, rerun)",
+             n_rve=warm["n_rve"], spacing_mm=0.8, dt_day=warm["dt_day"], n_substeps=warm["n_substeps"],
+             compile_s=0.0, run_s=warm["wall_s"], metric="wall", value=warm["wall_s"], unit="s",
+             note="kernels already compiled", years=years, loss=warm["loss"]),
+    ]
+    return rows, {"cold_wall_s": cold["wall_s"], "loss": cold["loss"], "years": years, "compile_s": compile_all}
+
+
+def bench_precision(env, commit, quick: bool, sim_info: dict | None) -> list:
+    """The same run at the other precision in a subprocess; relative difference of the area loss."""
+    years = 1.0 if quick else 40.0
+    other = "f32" if env["precision"] == "f64" else "f64"
+    thr = env["threads"] if runtime.current().threads is not None else None
+    res_o = run_child("sim", {"spacing_mm": 0.8, "years": years, "repeat": False}, env["arch"], other, thr)
+    if sim_info is not None and sim_info["years"] == years:
+        loss_self, wall_self = sim_info["loss"], sim_info["cold_wall_s"]
+    else:
+        r = run_child("sim", {"spacing_mm": 0.8, "years": years, "repeat": False}, env["arch"], env["precision"], thr)
+        loss_self, wall_self = r["cold"]["loss"], r["cold"]["wall_s"]
+    o = res_o["cold"]
+    loss64, loss32 = (loss_self, o["loss"]) if other == "f32" else (o["loss"], loss_self)
+    rel = abs(loss32 - loss64) / max(abs(loss64), 1e-300)
+    ok = rel < 1e-4
+    env_o = dict(env, precision=other)
+    return [_row(env_o, commit, "precision", f"osteoporosis {years:g} y at {other} (subprocess) vs {env['precision']}",
+                 n_rve=o["n_rve"], spacing_mm=0.8, dt_day=o["dt_day"], n_substeps=o["n_substeps"],
+                 compile_s=0.0, run_s=o["wall_s"], metric="|loss32-loss64|/loss64", value=max(rel, 1e-300),
+                 unit="-", note=("f32 acceptable (< 1e-4 of the loss)" if ok else
+                                 "f32 NOT acceptable (>= 1e-4 of the loss): use f64") +
+                 f"; cold wall {o['wall_s']:.2f} s vs {wall_self:.2f} s",
+                 loss_f64=loss64, loss_f32=loss32, f32_acceptable=ok, cold_wall_other_s=o["wall_s"],
+                 cold_wall_self_s=wall_self)]
+
+
+def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
+    """Same scenario on finer grids, equal RVE-years per grid (years scaled by n_0.8 / n)."""
+    from .scan import bundled_section
+    spacings = (0.8, 0.4) if quick else (0.8, 0.4, 0.2, 0.1)
+    years_08 = 0.5 if quick else 40.0
+    n08 = bundled_section("young", spacing_mm=0.8).nodes()[0].size
+    _osteoporosis_run(0.8, 10.0 / _DAYS_PER_YEAR)   # warm-up: compile every kernel outside the timed runs
+    rows, costs = [], {}
+    for s in spacings:
+        n = bundled_section("young", spacing_mm=s).nodes()[0].size
+        years = years_08 * n08 / n
+        r = _osteoporosis_run(s, years)
+        per = r["wall_s"] / (r["n_rve"] * years)
+        costs[s] = per
+        rows.append(_row(env, commit, "grid", f"osteoporosis {years:.4g} y at {s:g} mm (equal RVE-years)",
+                         n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
+                         compile_s=0.0, run_s=r["wall_s"], metric="cost per RVE-year", value=per * 1e6, unit="us",
+                         note=f"{years:.4g} simulated years ({years_08:g} y x n(0.8 mm)/n) so every grid does "
+                              f"{years_08 * n08:.0f} RVE-years; setup {r['setup_s']:.2f} s included; warm",
+                         years=years, loss=r["loss"], active_fraction=r["active_fraction"],
+                         ns_per_rve_substep=r["wall_s"] / (r["n_rve"] * r["n_substeps"]) * 1e9))
+    vals = list(costs.values())
+    spread = (max(vals) - min(vals)) / min(vals)
+    return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread}
+
+
+# ================================================================================================ calibration
+def bench_calibration(env, commit, quick: bool) -> tuple[list, dict]:
+    from . import params as P
+    from .calibration import calibrate_pth
+    from .scan import bundled_section
+    spacing = 1.6 if quick else 0.8
+    xtol = 1e-3 if quick else 2e-5
+    section = bundled_section("young", spacing_mm=spacing)
+    p = P.preset("paper")
+    calibrate_pth(section, p, method="sequential", xtol_pM=1.0, search_excess_pM=(1e-3, 300.0))  # warm-up
+    rows, out = [], {}
+    for method in ("batched", "sequential"):
+        r = calibrate_pth(section, p, method=method, xtol_pM=xtol)
+        n = section.nodes()[0].size
+        out[method] = {"fitted_pM": r.fitted, "achieved": r.achieved, "wall_s": r.wall_s,
+                       "evaluations": r.evaluations, "rounds": r.rounds}
+        rows.append(_row(env, commit, "calibration", f"P_PTH^OP {method} ({r.evaluations} runs, {r.rounds} rounds)",
+                         n_rve=n, spacing_mm=spacing, dt_day=p.numerics.dt_day,
+                         n_substeps=math.ceil(r.window_days / p.numerics.dt_day), compile_s=0.0,
+                         run_s=r.wall_s, metric="calibration wall", value=r.wall_s, unit="s",
+                         note=f"fitted {r.fitted:.6f} pM, loss {100 * r.achieved:.5f} % (target "
+                              f"{100 * r.target:g} %), xtol {xtol:g} pM",
+                         fitted_pM=r.fitted, achieved=r.achieved, target=r.target, xtol_pM=xtol,
+                         evaluations=r.evaluations, rounds=r.rounds))
+    out["fitted_difference_pM"] = abs(out["batched"]["fitted_pM"] - out["sequential"]["fitted_pM"])
+    return rows, out
+
+
+# ================================================================================================ kernel
+def _kernel_inputs(n: int, pth: str = "osteoporosis"):
+    """n RVEs at their exact steady state for fbm spread over (0.05, 0.95), one osteoporotic parameter row."""
+    from . import cells as C
+    from . import params as P
+    p = P.preset("paper")
+    f = np.linspace(0.05, 0.95, min(n, 1000))
+    base = C.steady_state(f, p)
+    state = np.ascontiguousarray(np.resize(base, (n, 5)))
+    prm = C.pack_parameters(p, PTH_pM=p.hormones.PTH_osteoporosis_pM if pth == "osteoporosis" else None)[None, :]
+    return state, prm
+
+
+def _time_kernel(state0, prm, nsteps, dt=0.25, repeats=3):
+    from taichi_bone.kernels import cells as K
+    n = state0.shape[0]
+    mu = np.zeros(n)
+    mem = np.zeros(n, dtype=np.int32)
+    flags = np.zeros(n, dtype=np.int32)
+    times = []
+    for _ in range(repeats):
+        y = state0.copy()
+        _sync()
+        t0 = time.perf_counter()
+        K.advance(y, mu, mem, prm, nsteps, float(dt), 0, flags)
+        _sync()
+        times.append(time.perf_counter() - t0)
+    if np.any(flags):
+        raise RuntimeError("the benchmark kernel launch flagged an unstable substep")
+    return times, y
+
+
+def bench_kernel(env, commit, quick: bool) -> tuple[list, dict]:
+    """The integrator kernel alone (mprk22, dt 0.25 d): RVE-substeps per second for 1e3 ... 1e6 RVEs."""
+    sizes = (1000, 10000) if quick else (1000, 10000, 100000, 1000000)
+    work = 2e5 if quick else 2e7                  # RVE-substeps per timed launch
+    if env["arch"] == "cuda":
+        work *= 20
+    repeats = 1 if quick else 3
+    # compile time of this process's kernel: first launch minus steady launch of a tiny problem
+    rows, out = [], {}
+    for n in sizes:
+        state, prm = _kernel_inputs(n)
+        nsteps = max(2, round(work / n))
+        first, _ = _time_kernel(state, prm, nsteps, repeats=1)
+        times, _ = _time_kernel(state, prm, nsteps, repeats=repeats)
+        t = _median(times)
+        rate = n * nsteps / t
+        out[n] = rate
+        rows.append(_row(env, commit, "kernel", f"advance mprk22, {n:.0e} RVEs x {nsteps} substeps",
+                         n_rve=n, spacing_mm=None, dt_day=0.25, n_substeps=nsteps, compile_s=0.0, run_s=t,
+                         metric="RVE-substeps/s", value=rate, unit="1/s",
+                         note=f"median of {repeats}; {1e9 / rate:.1f} ns per RVE-substep; fbm in (0.05, 0.95)",
+                         ns_per_rve_substep=1e9 / rate, times_s=times, first_launch_s=first[0]))
+    return rows, {"rve_substeps_per_s": {str(k): v for k, v in out.items()}}
+
+
+# ================================================================================================ baselines
+def _baseline_work(quick: bool):
+    from . import cells as C
+    from . import params as P
+    from .scan import bundled_section
+    p = P.preset("paper")
+    fbm = bundled_section("young", spacing_mm=0.8).nodes()[0]
+    y0 = C.steady_state(fbm, p)
+    prm = C.pack_parameters(p, PTH_pM=p.hormones.PTH_osteoporosis_pM)
+    span = 30.0 if quick else _DAYS_PER_YEAR
+    # SciPy / reference subset: RVEs spread over the remodelling range, outside the paper preset's
+    # instability band (fbm > 0.985, MODEL_SPEC §11) where the unclipped reference and the clipped kernel differ.
+    ok = np.flatnonzero((fbm > 0.01) & (fbm < 0.98))
+    m = 2 if quick else 8
+    subset = ok[np.argsort(fbm[ok])][np.linspace(0, ok.size - 1, m).astype(int)]
+    return fbm, y0, prm, span, subset
+
+
+def _rel_err(y_end, y0, ref_end):
+    """max |Δfbm − Δfbm_ref| / max |Δfbm_ref| over the subset (Δ over the span)."""
+    d_ref = ref_end[:, 4] - y0[:, 4]
+    return float(np.max(np.abs((y_end[:, 4] - y0[:, 4]) - d_ref)) / max(np.max(np.abs(d_ref)), 1e-300))
+
+
+def _scipy_loop(y0s, prm, span, method, rtol):
+    from scipy.integrate import solve_ivp
+
+    from . import cells as C
+    out, nfev = [], 0
+    for y in y0s:
+        atol = rtol * 1e-2 * np.maximum(np.abs(y), 1e-30)
+        sol = solve_ivp(lambda _t, u: C.rhs(u, 0.0, prm), (0.0, span), y, method=method, rtol=rtol, atol=atol)
+        if not sol.success:
+            raise RuntimeError(f"solve_ivp {method} rtol={rtol:g} failed: {sol.message}")
+        out.append(sol.y[:, -1])
+        nfev += sol.nfev
+    return np.array(out), nfev
+
+
+def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) -> tuple[list, dict]:
+    """Kernel vs NumPy twin vs SciPy per-RVE loop on the same work, errors vs a tight Radau reference."""
+    from . import reference
+    from .integrators import CellIntegrator, advance_numpy, substeps_for
+    _, y0, prm, span, subset = _baseline_work(quick)
+    n = y0.shape[0]
+    dt = 0.25
+    nsteps = substeps_for(span, dt)[0]
+    rve_years = n * span / _DAYS_PER_YEAR
+    rows, out = [], {}
+    # the tight reference on the subset
+    t0 = time.perf_counter()
+    ref = np.array([reference.reference_final(y0[i], prm, span, rtol=_REF_RTOL) for i in subset])
+    t_ref = (time.perf_counter() - t0) / subset.size
+    # kernel: the whole work
+    integ = CellIntegrator(prm[None, :])
+    integ.advance(y0[:4], 0.0, 0, 1.0, dt)   # warm-up
+    times = []
+    for _ in range(1 if quick else 3):
+        _sync()
+        t0 = time.perf_counter()
+        yk = integ.advance(y0, 0.0, 0, span, dt)
+        _sync()
+        times.append(time.perf_counter() - t0)
+    t_kernel = _median(times)
+    err_kernel = _rel_err(yk[subset], y0[subset], ref)
+    err_k_half = _rel_err(integ.advance(y0[subset], 0.0, 0, span, dt / 2), y0[subset], ref)
+    # NumPy twin: the whole work in the full run, a tenth of the substeps (scaled) in quick mode
+    span_np = span if not quick else span / 10
+    t0 = time.perf_counter()
+    yn = advance_numpy(y0, 0.0, 0, prm[None, :], span_np, dt)
+    t_numpy = (time.perf_counter() - t0) * span / span_np
+    err_numpy = _rel_err(yn[subset], y0[subset], ref) if span_np == span else None
+    base = {"n_rve": n, "spacing_mm": 0.8, "dt_day": dt, "n_substeps": nsteps, "compile_s": 0.0}
+    rows.append(_row(env, commit, "baselines", f"Taichi kernel mprk22 dt={dt:g} d (all {n} RVEs, {span:g} d)",
+                     run_s=t_kernel, metric="cost per RVE-year", value=t_kernel / rve_years * 1e6, unit="us",
+                     note=f"rel. error {err_kernel:.2e} (dt/2: {err_k_half:.2e}) vs Radau rtol {_REF_RTOL:g}",
+                     error=err_kernel, error_half_dt=err_k_half, **base))
+    rows.append(_row(env, commit, "baselines", f"NumPy advance_numpy mprk22 dt={dt:g} d (vectorised over RVEs)",
+                     run_s=t_numpy, metric="cost per RVE-year", value=t_numpy / rve_years * 1e6, unit="us",
+                     note=(f"same scheme, rel. error {err_numpy:.2e}; {t_numpy / t_kernel:.1f}x the kernel"
+                           if span_np == span else f"ran {span_np:g} d, scaled x{span / span_np:g}; "
+                                                   f"{t_numpy / t_kernel:.1f}x the kernel"),
+                     error=err_numpy, ratio_vs_kernel=t_numpy / t_kernel, **base))
+    settings = ([("RK45", 1e-3), ("Radau", 1e-3)] if quick else
+                [("RK45", 1e-3), ("RK45", 1e-5), ("LSODA", 1e-3), ("LSODA", 1e-6), ("Radau", 1e-2),
+                 ("Radau", 1e-3), ("Radau", 1e-4), ("Radau", 1e-6)])
+    sp = []
+    for method, rtol in settings:
+        t0 = time.perf_counter()
+        ys, nfev = _scipy_loop(y0[subset], prm, span, method, rtol)
+        per_rve = (time.perf_counter() - t0) / subset.size
+        err = _rel_err(ys, y0[subset], ref)
+        t_scaled = per_rve * n
+        sp.append({"method": method, "rtol": rtol, "error": err, "s_per_rve": per_rve, "t_scaled_s": t_scaled,
+                   "ratio_vs_kernel": t_scaled / t_kernel, "nfev_per_rve": nfev / subset.size})
+        rows.append(_row(env, commit, "baselines", f"SciPy solve_ivp {method} rtol={rtol:g}, per-RVE loop",
+                         run_s=t_scaled, metric="cost per RVE-year", value=t_scaled / rve_years * 1e6, unit="us",
+                         note=f"ran {subset.size} RVEs, scaled x{n / subset.size:.1f}; rel. error {err:.2e}; "
+                              f"{t_scaled / t_kernel:.0f}x the kernel",
+                         error=err, ratio_vs_kernel=t_scaled / t_kernel, nfev_per_rve=nfev / subset.size,
+                         **{**base, "dt_day": None, "n_substeps": None}))
+    # equal accuracy: the cheapest SciPy setting at least as accurate as the kernel at its default dt
+    good = [s for s in sp if s["error"] <= err_kernel]
+    best = min(good, key=lambda s: s["t_scaled_s"]) if good else min(sp, key=lambda s: s["error"])
+    out.update({"span_days": span, "n_rve": n, "subset": int(subset.size), "kernel_s": t_kernel,
+                "kernel_error": err_kernel, "numpy_s": t_numpy, "numpy_ratio": t_numpy / t_kernel, "scipy": sp,
+                "equal_accuracy": {"method": best["method"], "rtol": best["rtol"], "error": best["error"],
+                                   "ratio": best["ratio_vs_kernel"], "matched": bool(good)},
+                "reference_s_per_rve": t_ref})
+    rk45 = [s for s in sp if s["method"] == "RK45"]
+    if rk45:
+        out["rk45_default_ratio"] = min(rk45, key=lambda s: s["t_scaled_s"])["ratio_vs_kernel"]
+    return rows, out
+
+
+# ================================================================================================ peak
+@ti.kernel
+def _fma_kernel(a: ti.types.ndarray(dtype=ti.f64, ndim=1), b: ti.f64, c: ti.f64, iters: ti.i32):
+    """8 independent chains ``x ← x·b + c`` per element (16 flops per iteration); result stored back."""
+    for i in range(a.shape[0]):
+        x0 = a[i]
+        x1 = x0 + 1.0
+        x2 = x0 + 2.0
+        x3 = x0 + 3.0
+        x4 = x0 + 4.0
+        x5 = x0 + 5.0
+        x6 = x0 + 6.0
+        x7 = x0 + 7.0
+        for _ in range(iters):
+            x0 = x0 * b + c
+            x1 = x1 * b + c
+            x2 = x2 * b + c
+            x3 = x3 * b + c
+            x4 = x4 * b + c
+            x5 = x5 * b + c
+            x6 = x6 * b + c
+            x7 = x7 * b + c
+        a[i] = x0 + x1 + x2 + x3 + x4 + x5 + x6 + x7
+
+
+@ti.kernel
+def _op_kernel(a: ti.types.ndarray(dtype=ti.f64, ndim=1), c: ti.f64, iters: ti.i32, op: ti.template()):
+    """8 independent chains of one operation per element: op 0 ``x ← c/(x + c)``, 1 ``x ← exp(−x)``,
+    2 ``x ← log(x + c)`` (each with one add or negation)."""
+    for i in range(a.shape[0]):
+        x = ti.Vector([a[i] + 0.125 * k for k in ti.static(range(8))], dt=ti.f64)
+        for _ in range(iters):
+            for k in ti.static(range(8)):
+                if ti.static(op == 0):
+                    x[k] = c / (x[k] + c)
+                elif ti.static(op == 1):
+                    x[k] = ti.exp(-x[k])
+                else:
+                    x[k] = ti.log(x[k] + c)
+        acc = 0.0
+        for k in ti.static(range(8)):
+            acc += x[k]
+        a[i] = acc
+
+
+def fma_numpy(a, b: float, c: float, iters: int) -> np.ndarray:
+    """NumPy float64 twin of :func:`_fma_kernel`."""
+    xs = [np.asarray(a, dtype=np.float64) + k for k in range(8)]
+    for _ in range(iters):
+        xs = [x * b + c for x in xs]
+    return sum(xs[1:], xs[0])
+
+
+def op_numpy(a, c: float, iters: int, op: int) -> np.ndarray:
+    """NumPy float64 twin of :func:`_op_kernel`."""
+    xs = [np.asarray(a, dtype=np.float64) + k * 0.125 for k in range(8)]
+    for _ in range(iters):
+        if op == 0:
+            xs = [c / (x + c) for x in xs]
+        elif op == 1:
+            xs = [np.exp(-x) for x in xs]
+        else:
+            xs = [np.log(x + c) for x in xs]
+    return sum(xs[1:], xs[0])
+
+
+def _time_micro(fn, n, iters, repeats):
+    a0 = np.linspace(0.1, 0.9, n)
+    times = []
+    for _ in range(repeats + 1):     # the first launch compiles
+        a = a0.copy()
+        _sync()
+        t0 = time.perf_counter()
+        fn(a, iters)
+        _sync()
+        times.append(time.perf_counter() - t0)
+    return _median(times[1:])
+
+
+def bench_peak(env, commit, quick: bool, kernel_ns: float | None) -> tuple[list, dict]:
+    """Machine peak (NumPy matmul, Taichi throughput kernels) and the cell kernel's distance from it."""
+    rows, out = [], {}
+    nmat = 512 if quick else 2048
+    A = np.random.default_rng(0).standard_normal((nmat, nmat))
+    A @ A
+    ts = []
+    for _ in range(2 if quick else 5):
+        t0 = time.perf_counter()
+        A @ A
+        ts.append(time.perf_counter() - t0)
+    gflops_mm = 2 * nmat ** 3 / _median(ts) / 1e9
+    rows.append(_row(env, commit, "peak", f"NumPy float64 matmul {nmat}x{nmat} (BLAS, SIMD)", n_rve=None,
+                     spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0, run_s=_median(ts),
+                     metric="GFLOP/s", value=gflops_mm, unit="GFLOP/s",
+                     note="host CPU, BLAS threads = all cores (the practical SIMD+FMA peak)"))
+    n = 20000 if quick else 200000
+    iters = 100 if quick else 1000
+    reps = 1 if quick else 3
+    t_fma = _time_micro(lambda a, it: _fma_kernel(a, 0.999999, 1e-7, it), n, iters, reps)
+    ns_flop = t_fma / (n * iters * 16) * 1e9
+    gflops_ti = 1.0 / ns_flop
+    per_op = {"add": ns_flop, "mul": ns_flop}
+    rows.append(_row(env, commit, "peak", "Taichi scalar mul+add throughput (8 chains per element)", n_rve=n,
+                     spacing_mm=None, dt_day=None, n_substeps=iters, compile_s=0.0, run_s=t_fma,
+                     metric="GFLOP/s", value=gflops_ti, unit="GFLOP/s",
+                     note=f"{ns_flop:.3f} ns per add or mul, all threads (no SIMD across elements)"))
+    for op, name in ((0, "div"), (1, "exp"), (2, "log")):
+        t = _time_micro(lambda a, it, op=op: _op_kernel(a, 2.0, it, op), n, iters // 4, reps)
+        ns = t / (n * (iters // 4) * 8) * 1e9
+        per_op[name] = ns
+        rows.append(_row(env, commit, "peak", f"Taichi {name} throughput (8 chains per element)", n_rve=n,
+                         spacing_mm=None, dt_day=None, n_substeps=iters // 4, compile_s=0.0, run_s=t,
+                         metric=f"ns per {name}", value=ns, unit="ns",
+                         note=f"{ns / ns_flop:.1f} add-equivalents; includes one add/neg per op"))
+    flops = sum(FLOPS_PER_SUBSTEP.values())
+    predicted = sum(FLOPS_PER_SUBSTEP[k] * per_op[k] for k in FLOPS_PER_SUBSTEP)
+    weighted = sum(FLOPS_PER_SUBSTEP[k] * per_op[k] / ns_flop for k in FLOPS_PER_SUBSTEP)
+    out.update({"matmul_gflops": gflops_mm, "taichi_scalar_gflops": gflops_ti, "ns_per_op": per_op,
+                "flops_per_substep": dict(FLOPS_PER_SUBSTEP), "flops_total": flops,
+                "weighted_add_equivalents": weighted, "predicted_ns_per_rve_substep": predicted})
+    if kernel_ns is not None:
+        achieved = flops / kernel_ns
+        out.update({"kernel_ns_per_rve_substep": kernel_ns, "kernel_gflops": achieved,
+                    "fraction_of_matmul_peak": achieved / gflops_mm,
+                    "fraction_of_scalar_peak": achieved / gflops_ti,
+                    "factor_vs_throughput_bound": kernel_ns / predicted})
+        rows.append(_row(env, commit, "peak", "cell kernel vs the throughput bound (weighted op count)", n_rve=None,
+                         spacing_mm=None, dt_day=0.25, n_substeps=None, compile_s=0.0, run_s=kernel_ns * 1e-9,
+                         metric="measured / bound", value=kernel_ns / predicted, unit="x",
+                         note=f"{flops} ops/substep ({weighted:.0f} add-equivalents): bound {predicted:.1f} ns, "
+                              f"measured {kernel_ns:.1f} ns; {achieved:.2f} GFLOP/s = "
+                              f"{100 * achieved / gflops_mm:.1f} % of matmul, {100 * achieved / gflops_ti:.0f} % "
+                              "of scalar peak"))
+    return rows, out
+
+
+# ================================================================================================ driver
+def _parse_include(include):
+    if not include:
+        return list(GROUPS)
+    names = []
+    for item in include:
+        names += [s.strip() for s in str(item).split(",") if s.strip()]
+    bad = [s for s in names if s not in GROUPS]
+    if bad:
+        raise BadInput(f"unknown benchmark {bad[0]!r}; choose from {', '.join(GROUPS)} (e.g. --only kernel)")
+    return [g for g in GROUPS if g in names]
+
+
+def _targets(summary: dict, quick: bool) -> list:
+    t = []
+    s = summary.get("sim")
+    if s is not None:
+        t.append({"target": "40-year micro-feedback run, 0.8 mm, < 10 s wall incl. compilation",
+                  "value": s["cold_wall_s"], "unit": "s", "met": bool(s["cold_wall_s"] < 10.0),
+                  "applies": not quick})
+    b = summary.get("baselines")
+    if b is not None:
+        ea = b["equal_accuracy"]
+        t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy",
+                  "value": ea["ratio"], "unit": "x", "met": bool(ea["ratio"] >= 1000 and ea["matched"]),
+                  "applies": not quick,
+                  "detail": f"{ea['method']} rtol {ea['rtol']:g} (error {ea['error']:.2e} vs kernel "
+                            f"{b['kernel_error']:.2e})"})
+    g = summary.get("grid")
+    if g is not None:
+        t.append({"target": "cost per RVE-year flat within 20 % from 0.8 to 0.1 mm", "value": 100 * g["spread"],
+                  "unit": "%", "met": bool(g["spread"] <= 0.2), "applies": not quick})
+    c = summary.get("calibration")
+    if c is not None:
+        best = min(c["batched"]["wall_s"], c["sequential"]["wall_s"])
+        t.append({"target": "full PTH calibration < 10 s", "value": c["batched"]["wall_s"], "unit": "s",
+                  "met": bool(c["batched"]["wall_s"] < 10.0), "applies": not quick,
+                  "detail": f"batched {c['batched']['wall_s']:.2f} s, sequential {c['sequential']['wall_s']:.2f} s "
+                            f"(best {best:.2f} s)"})
+    return t
+
+
+def run_all(quick: bool = False, out: Path | str = Path("results/bench"), include: list[str] | None = None) -> dict:
+    """Run the benchmarks (Taichi must be initialised) and write ``out/bench.json``.
+
+    Args:
+        quick: a reduced version (seconds) for the tests.
+        out: output folder.
+        include: benchmark groups to run (default all of :data:`GROUPS`; items may be comma-separated).
+
+    Returns:
+        ``{"meta": {...}, "rows": [...], "summary": {...}, "targets": [...]}``.
+    """
+    groups = _parse_include(include)
+    env = _env()
+    commit = git_commit()
+    meta = {"machine": machine_info(), "runtime": env, "commit": commit, "quick": bool(quick), "groups": groups,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    t_all = time.perf_counter()
+    rows, summary = [], {}
+    if "sim" in groups:
+        r, summary["sim"] = bench_sim(env, commit, quick)
+        rows += r
+    if "precision" in groups:
+        rows += bench_precision(env, commit, quick, summary.get("sim"))
+        summary["precision"] = rows[-1]["extra"]
+    if "grid" in groups:
+        r, summary["grid"] = bench_grid(env, commit, quick)
+        rows += r
+    if "calibration" in groups:
+        r, summary["calibration"] = bench_calibration(env, commit, quick)
+        rows += r
+    kernel_ns = None
+    if "kernel" in groups:
+        r, summary["kernel"] = bench_kernel(env, commit, quick)
+        rows += r
+        kernel_ns = r[-1]["extra"]["ns_per_rve_substep"]
+    if "baselines" in groups:
+        r, summary["baselines"] = bench_baselines(env, commit, quick)
+        rows += r
+    if "peak" in groups:
+        r, summary["peak"] = bench_peak(env, commit, quick, kernel_ns)
+        rows += r
+    meta["total_s"] = time.perf_counter() - t_all
+    meta["machine"]["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    report = {"meta": meta, "rows": rows, "summary": summary, "targets": _targets(summary, quick)}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "bench.txt").write_text(format_report(report) + "\n")
+    return report
+
+
+def _fmt(x, digits=3):
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        if x == 0:
+            return "0"
+        if abs(x) >= 1e5 or abs(x) < 1e-3:
+            return f"{x:.{digits}e}"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def format_report(report: dict) -> str:
+    """The report as a plain-text table (one line per row), the targets and the FLOP analysis."""
+    m = report["meta"]
+    mach, rt = m["machine"], m["runtime"]
+    lines = [(f"taichi-bone bench{' (quick)' if m.get('quick') else ''}: commit {m['commit']}, "
+              f"{mach['cpu_model']} ({mach['logical_cpus']} logical CPUs), arch {rt['arch']}, {rt['precision']}, "
+              f"{rt['threads']} threads, taichi {rt['taichi']}, total {m.get('total_s', 0):.1f} s"),
+             f"load average at start {_fmt(mach.get('loadavg_start'))}, end {_fmt(mach.get('loadavg_end'))}", ""]
+    head = ("group", "case", "arch", "prec", "thr", "grid", "n_rve", "dt", "substeps", "compile_s", "run_s",
+            "value", "unit", "metric")
+    table = [head]
+    for r in report["rows"]:
+        table.append((r["group"], r["case"], r["arch"], r["precision"], str(r["threads"]),
+                      _fmt(r["spacing_mm"]), _fmt(r["n_rve"]), _fmt(r["dt_day"]), _fmt(r["n_substeps"]),
+                      _fmt(r["compile_s"]), _fmt(r["run_s"]), _fmt(r["value"]), r["unit"], r["metric"]))
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    for j, row in enumerate(table):
+        lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+        if j == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    notes = [f"  [{r['group']}] {r['case']}: {r['note']}" for r in report["rows"] if r.get("note")]
+    if notes:
+        lines += ["", "notes:"] + notes
+    if report.get("targets"):
+        lines += ["", "targets:"]
+        for t in report["targets"]:
+            state = ("MET" if t["met"] else "MISSED") if t.get("applies", True) else "n/a in quick mode"
+            lines.append(f"  {t['target']}: {_fmt(float(t['value']))} {t['unit']} -> {state}"
+                         + (f" ({t['detail']})" if t.get("detail") else ""))
+    pk = report["summary"].get("peak")
+    if pk:
+        lines += ["", "hardware limit:",
+                  (f"  ops per RVE-substep (mprk22): {pk['flops_per_substep']} = {pk['flops_total']} "
+                   f"({pk['weighted_add_equivalents']:.0f} add-equivalents at the measured throughputs)"),
+                  (f"  throughput bound {pk['predicted_ns_per_rve_substep']:.1f} ns per RVE-substep; "
+                   f"matmul peak {pk['matmul_gflops']:.1f} GFLOP/s, Taichi scalar peak "
+                   f"{pk['taichi_scalar_gflops']:.2f} GFLOP/s")]
+        if "kernel_ns_per_rve_substep" in pk:
+            lines.append(f"  kernel {pk['kernel_ns_per_rve_substep']:.1f} ns per RVE-substep = "
+                         f"{pk['factor_vs_throughput_bound']:.2f}x the bound, {pk['kernel_gflops']:.2f} GFLOP/s "
+                         f"({100 * pk['fraction_of_matmul_peak']:.1f} % of matmul peak)")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main(sys.argv[1:]))

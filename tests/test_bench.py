@@ -1,0 +1,91 @@
+"""Benchmark harness (issue 7): quick-mode smoke test of the report, the table and the peak kernels' twins.
+
+Timings are not asserted (the machine is shared); only structure, positivity and finiteness.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from taichi_bone import bench
+from taichi_bone.errors import BadInput
+
+ROW_KEYS = {"group", "case", "arch", "precision", "threads", "spacing_mm", "n_rve", "dt_day", "n_substeps",
+            "compile_s", "run_s", "metric", "value", "unit", "note", "commit", "extra"}
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    return bench.run_all(quick=True, out=out), out
+
+
+def test_quick_report_structure(quick_report):
+    report, out = quick_report
+    assert set(report) == {"meta", "rows", "summary", "targets"}
+    assert report["meta"]["quick"] is True
+    assert report["meta"]["machine"]["logical_cpus"] >= 1
+    assert report["meta"]["commit"]
+    groups = {r["group"] for r in report["rows"]}
+    assert groups == set(bench.GROUPS)
+    for r in report["rows"]:
+        assert ROW_KEYS <= set(r), r["case"]
+        assert r["arch"] in ("cpu", "cuda") and r["precision"] in ("f64", "f32")
+        assert r["threads"] >= 1
+        assert math.isfinite(r["value"]) and r["value"] > 0, r["case"]
+        assert math.isfinite(r["run_s"]) and r["run_s"] > 0, r["case"]
+        assert math.isfinite(r["compile_s"]) and r["compile_s"] >= 0, r["case"]
+        assert r["commit"] == report["meta"]["commit"]
+    # the JSON on disk is the same report
+    on_disk = json.loads((out / "bench.json").read_text())
+    assert len(on_disk["rows"]) == len(report["rows"])
+
+
+def test_quick_report_contents(quick_report):
+    report, _ = quick_report
+    s = report["summary"]
+    # cold run includes compilation, measured separately
+    cold = next(r for r in report["rows"] if r["group"] == "sim" and "cold" in r["case"])
+    assert cold["compile_s"] > 0 and cold["value"] >= cold["run_s"]
+    # calibrations agree to within a few tolerances
+    c = s["calibration"]
+    assert c["fitted_difference_pM"] < 1e-2   # quick mode: xtol 1e-3 pM
+    assert abs(c["batched"]["achieved"] - 0.01) < 1e-3
+    # kernel sizes and baseline errors
+    assert set(s["kernel"]["rve_substeps_per_s"]) == {"1000", "10000"}
+    b = s["baselines"]
+    assert 0 < b["kernel_error"] < 0.05
+    assert b["equal_accuracy"]["ratio"] > 0
+    pk = s["peak"]
+    assert pk["flops_total"] == sum(bench.FLOPS_PER_SUBSTEP.values())
+    assert pk["predicted_ns_per_rve_substep"] > 0 and pk["kernel_ns_per_rve_substep"] > 0
+    assert len(report["targets"]) == 4 and all(not t["applies"] for t in report["targets"])
+
+
+def test_format_report_prints_table(quick_report):
+    report, _ = quick_report
+    text = bench.format_report(report)
+    lines = text.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("group"))
+    for col in ("arch", "prec", "thr", "grid", "n_rve", "substeps", "compile_s", "run_s"):
+        assert col in lines[head]
+    assert set(lines[head + 1]) <= {"-", " "}
+    assert all(r["case"] in text for r in report["rows"])
+    assert "targets:" in text and "hardware limit:" in text
+
+
+def test_peak_kernels_match_numpy_twins():
+    a = np.linspace(0.1, 0.9, 37)
+    x = a.copy()
+    bench._fma_kernel(x, 0.999, 1e-3, 50)
+    np.testing.assert_allclose(x, bench.fma_numpy(a, 0.999, 1e-3, 50), rtol=1e-13)
+    for op in (0, 1, 2):
+        x = a.copy()
+        bench._op_kernel(x, 2.0, 20, op)
+        np.testing.assert_allclose(x, bench.op_numpy(a, 2.0, 20, op), rtol=1e-12)
+
+
+def test_unknown_group_is_bad_input(tmp_path):
+    with pytest.raises(BadInput, match="unknown benchmark"):
+        bench.run_all(quick=True, out=tmp_path, include=["nope"])
