@@ -14,8 +14,8 @@ defaults, and every result records the fitted value and the achieved target.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 

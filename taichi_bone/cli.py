@@ -197,9 +197,9 @@ def cmd_tables(args):
 
 
 def cmd_mechanics(args):
-    import numpy as np
-
     import dataclasses
+
+    import numpy as np
 
     from . import beam
     from .params import preset

@@ -202,7 +202,7 @@ class ModelParams:
 
     SECTIONS = ("cells", "bone", "micro", "loads", "stimulus", "hormones", "numerics")
 
-    def with_values(self, **sections: dict) -> "ModelParams":
+    def with_values(self, **sections: dict) -> ModelParams:
         """Return a copy with some fields changed, e.g. ``p.with_values(bone={'s_f': 1.0})``."""
         changes = {}
         for name, values in sections.items():
@@ -218,7 +218,7 @@ class ModelParams:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelParams":
+    def from_dict(cls, d: dict) -> ModelParams:
         base = preset(d.get("preset", "paper"))
         return base.with_values(**{k: v for k, v in d.items() if k != "preset"})
 

@@ -85,7 +85,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
                 actual = "cuda" if ti.lang.impl.current_cfg().arch == ti.cuda else "cpu"
             except Exception:
                 if arch == "cuda":
-                    raise BadInput("CUDA was requested but is not available on this machine; use --arch cpu or auto")
+                    raise BadInput("CUDA was requested but is not available on this machine; "
+                                   "use --arch cpu or auto") from None
                 actual = None
             if actual == "cpu" and arch == "cuda":
                 raise BadInput("CUDA was requested but Taichi fell back to the CPU; use --arch cpu or auto")

@@ -111,7 +111,7 @@ class Scenario:
         return json.dumps(self.to_dict())
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Scenario":
+    def from_dict(cls, d: dict) -> Scenario:
         known = {f for f in cls.__dataclass_fields__}
         unknown = set(d) - known
         if unknown:
@@ -126,7 +126,7 @@ class Scenario:
                 d[k] = tuple(tuple(p) for p in d[k])
         return cls(**d)
 
-    def with_duration(self, duration_days: float) -> "Scenario":
+    def with_duration(self, duration_days: float) -> Scenario:
         d = self.to_dict()
         d["duration_days"] = duration_days
         return Scenario.from_dict(d)

@@ -67,7 +67,7 @@ class Section:
         out[self.mask] = values
         return out
 
-    def with_fbm(self, fbm: np.ndarray) -> "Section":
+    def with_fbm(self, fbm: np.ndarray) -> Section:
         return Section(fbm=fbm, spacing_mm=self.spacing_mm, y0_mm=self.y0_mm, z0_mm=self.z0_mm, meta=dict(self.meta))
 
 

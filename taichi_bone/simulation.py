@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -123,7 +123,7 @@ class Simulation:
         self.psi0 = {}
         self._last_beam: list = [None] * self.K
         self.beam0 = []   # the reference beam solution of every member (t = 0, habitual loads)
-        for k, p in enumerate(self.members):
+        for k in range(self.K):
             sol = self._beam(k, load_factor=1.0, fbm=fbm0)
             self.beam0.append(sol)
             self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
@@ -169,7 +169,7 @@ class Simulation:
 
     def _parameter_matrix(self) -> np.ndarray:
         rows = []
-        for k, p in enumerate(self.members):
+        for _k, p in enumerate(self.members):
             rows.append(cells.pack_parameters(p, PTH_pM=self.scenario.pth_at(self.t_day, p),
                                               kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
                                               lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0))
@@ -222,7 +222,7 @@ class Simulation:
         mech = [set(np.round(self.mechanics_times(k), 9).tolist()) for k in range(self.K)]
         times, areas, snaps = [], [], []
         compile_s = 0.0
-        for i, t in enumerate(events):
+        for _i, t in enumerate(events):
             if t < start_day - 1e-9:
                 continue
             if t > self.t_day + 1e-9:

@@ -191,7 +191,7 @@ def test_load_factor_scales_strain_and_energy():
 
 def test_kernel_matches_numpy_twin_on_random_fields():
     rng = np.random.default_rng(11)
-    for trial in range(3):
+    for _trial in range(3):
         n = int(rng.integers(300, 2000))
         y = rng.uniform(-20.0, 25.0, n)
         z = rng.uniform(-15.0, 18.0, n)

@@ -173,7 +173,8 @@ def porosity_cortex(p: ScanParams, s, theta):
     """Target porosity in the cortex (SCAN_RECIPE §4 step 4): P₀ + (P_base(s) − P₀)·A(θ)·smoothstep(s/0.05)."""
     p0 = p.knots_p[0]
     base = np.interp(s, p.knots_s, p.knots_p)
-    g = lambda d: np.exp(-0.5 * (_wrap(d) / 0.35) ** 2)
+    def g(d):
+        return np.exp(-0.5 * (_wrap(d) / 0.35) ** 2)
     gain = 1.0 + p.a_post * g(theta + np.pi / 2) + p.a_al * g(theta - np.pi / 4)
     return np.clip(p0 + (base - p0) * gain * _smoothstep(s / 0.05), 0.0, 0.95)
 

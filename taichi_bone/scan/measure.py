@@ -92,7 +92,8 @@ def pores(scan, bone: np.ndarray | None = None, min_deq_um: float = 20.0, max_de
     idx = lab.ravel()
     area = np.bincount(idx, minlength=n + 1)[1:] * h * h
     rr, cc = np.indices(lab.shape)
-    w = lambda a: np.bincount(idx, a.ravel().astype(np.float64), minlength=n + 1)[1:]
+    def w(a):
+        return np.bincount(idx, a.ravel().astype(np.float64), minlength=n + 1)[1:]
     cnt = area / (h * h)
     mr, mc = w(rr) / cnt, w(cc) / cnt
     vrr = w(rr * rr) / cnt - mr ** 2 + 1 / 12
