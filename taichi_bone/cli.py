@@ -108,6 +108,10 @@ def cmd_run(args):
     if n_hi:
         _say(args, f"note: {n_hi} RVEs start above fbm 0.985, where the paper preset is unstable (MODEL_SPEC §11); "
                    "see --fbm-cap for a sensitivity run")
+    n_lo = summary.get("n_rve_start_in_0_to_1e-3", [0])[0]
+    if n_lo:
+        _say(args, f"note: {n_lo} RVEs start with 0 < fbm < 1e-3, where the paper preset's steady state is also "
+                   "unstable (the dome's slope is infinite at 0); such values are usually scan round-off")
     return 0
 
 

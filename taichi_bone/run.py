@@ -124,6 +124,7 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
                "bone_area_final_mm2": rec.bone_area_mm2[:, -1].tolist(),
                "relative_area_change_final": rel[:, -1].tolist(),
                "n_rve_start_above_0.985": rec.n_unstable_start.tolist(),
+               "n_rve_start_in_0_to_1e-3": sim.n_unstable_low_start().tolist(),
                "wall_s": wall, "first_launch_s_incl_compile": rec.compile_s, "substeps": rec.n_substeps,
                "result": str(nc_path), "gif": str(gif) if gif else None}
     yearly = [i for i, t in enumerate(rec.times_day) if abs(t - 365.0) < 1e-6]

@@ -75,6 +75,9 @@ class RunRecord:
 
 #: MODEL_SPEC §11: with s_f = 100 the steady state is linearly unstable above about this fbm (beta dome).
 PAPER_INSTABILITY_FBM = 0.985
+#: Found here (Jacobian eigenvalues of the steady state, beta dome): the infinite slope of the dome at 0+
+#: also makes 0 < fbm < ~1e-3 unstable with s_f = 100 (< ~5e-6 with s_f = 1); fbm = 0 itself is a fixed point.
+PAPER_INSTABILITY_LOW_FBM = 1e-3
 
 
 class Simulation:
@@ -203,6 +206,11 @@ class Simulation:
         """(K,) RVEs whose initial fbm lies in the paper-preset instability band (s_f > 1; MODEL_SPEC §11)."""
         return np.array([int((self.fbm0 > PAPER_INSTABILITY_FBM).sum()) if p.bone.s_f > 1 else 0
                          for p in self.members])
+
+    def n_unstable_low_start(self) -> np.ndarray:
+        """(K,) RVEs starting in the low unstable band 0 < fbm < 1e-3 (s_f > 1; see PAPER_INSTABILITY_LOW_FBM)."""
+        low = (self.fbm0 > 0) & (self.fbm0 < PAPER_INSTABILITY_LOW_FBM)
+        return np.array([int(low.sum()) if p.bone.s_f > 1 else 0 for p in self.members])
 
     # ----------------------------------------------------------------------------------------- loop
     def run(self, on_snapshot: Callable[[Snapshot], None] | None = None, keep_fields: bool = False,

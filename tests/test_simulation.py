@@ -123,3 +123,30 @@ def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):
     capped = Simulation(young, [paper], scenarios.osteoporosis(1.0), fbm_cap=0.98)
     assert capped.fbm0.max() <= 0.98
     assert capped.n_unstable_start()[0] == 0
+
+
+def test_steady_state_stability_bands_of_the_paper_preset():
+    """Jacobian eigenvalues at the calibrated steady state: unstable above ~0.98 (MODEL_SPEC §11) and, found
+    here, for 0 < fbm < ~1e-3 (the beta dome's infinite slope at 0+); stable in between; s_f = 1 is stable
+    except for a band below ~1e-5."""
+    from taichi_bone import cells
+
+    def max_real_eig(f, prm):
+        y0 = cells.steady_state(np.array([f]), prm)[0]
+        J = np.zeros((5, 5))
+        for j in range(5):
+            h = 1e-6 * max(abs(y0[j]), 1e-30)
+            yp, ym = y0.copy(), y0.copy()
+            yp[j] += h
+            ym[j] -= h
+            J[:, j] = (cells.rhs(yp[None], np.zeros(1), prm)[0] - cells.rhs(ym[None], np.zeros(1), prm)[0]) / (2 * h)
+        return np.linalg.eigvals(J).real.max()
+
+    paper = cells.pack_parameters(preset("paper"))
+    consistent = cells.pack_parameters(preset("consistent"))
+    assert max_real_eig(0.99, paper) > 1e-2
+    assert max_real_eig(1e-4, paper) > 1e-2
+    for f in (0.01, 0.2, 0.5, 0.9, 0.95):
+        assert max_real_eig(f, paper) < 1e-6, f
+    for f in (1e-4, 0.5, 0.99):
+        assert max_real_eig(f, consistent) < 1e-6, f
