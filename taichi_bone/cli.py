@@ -231,9 +231,10 @@ def cmd_prepare(args):
     from . import scan
     orientation = {}
     if args.rotate_deg is not None:
-        orientation["rotate_deg"] = args.rotate_deg
+        orientation["rotation_deg"] = args.rotate_deg
     if args.mirror:
         orientation["mirror"] = True
+        orientation.setdefault("rotation_deg", 0.0)
     section, _stages = scan.prepare(args.scan, out_dir=args.out, spacing_mm=args.spacing_mm, pixel_um=args.pixel_um,
                                     threshold=args.threshold, **({"orientation": orientation} if orientation else {}))
     _say(args, f"wrote {args.out}/fbm.npy: {int(section.mask.sum())} RVEs at {section.spacing_mm} mm")
@@ -242,8 +243,9 @@ def cmd_prepare(args):
 
 def cmd_generate_scan(args):
     from . import scan
-    path = scan.generate_scan(args.preset, args.seed, args.pixel_um, args.out)
-    _say(args, f"wrote {path}")
+    result = scan.generate_scan(args.preset, args.seed, args.pixel_um, args.out)
+    _say(args, f"wrote {args.out} ({result.n}x{result.n} px at {args.pixel_um:g} um, "
+               f"preset {args.preset}, seed {args.seed}) and its JSON sidecar")
     return 0
 
 
