@@ -102,3 +102,14 @@ def validate_fbm_grid(fbm, spacing_mm: float) -> None:
                        "a volume fraction in percent must be divided by 100")
     if not (v > 0).any():
         raise BadInput("the section contains no bone (fbm = 0 everywhere); check the scan threshold")
+
+
+def disk_section(radius: int = 5, spacing_mm: float = 0.8, meta: dict | None = None) -> Section:
+    """A small synthetic section for tests and examples: a disk of ``radius`` nodes centred on the origin,
+    with fbm rising from 0.2 at the centre to 0.95 at the rim."""
+    n = 2 * radius + 3
+    i, j = np.mgrid[0:n, 0:n] - (n - 1) / 2
+    r = np.hypot(i, j)
+    fbm = np.where(r <= radius, np.clip(0.2 + 0.15 * r, 0, 0.95), np.nan)
+    c = -(n - 1) / 2 * spacing_mm
+    return Section(fbm=fbm, spacing_mm=spacing_mm, y0_mm=c, z0_mm=c, meta=dict(meta or {}))

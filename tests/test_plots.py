@@ -8,15 +8,11 @@ import pytest
 from taichi_bone import fielddump, plots, results, viewer
 from taichi_bone.errors import BadInput
 from taichi_bone.section import Section
+from taichi_bone.section import disk_section as _disk
 
 
 def disk_section(radius=5, spacing=0.8) -> Section:
-    n = 2 * radius + 3
-    i, j = np.mgrid[0:n, 0:n] - (n - 1) / 2
-    r = np.hypot(i, j)
-    fbm = np.where(r <= radius, np.clip(0.2 + 0.15 * r, 0, 0.95), np.nan)
-    c = -(n - 1) / 2 * spacing
-    return Section(fbm=fbm, spacing_mm=spacing, y0_mm=c, z0_mm=c)
+    return _disk(radius, spacing)
 
 
 def fake_snapshot(sec, t, k=2, mech=True):
