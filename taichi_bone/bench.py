@@ -14,9 +14,11 @@
   sequential one (Brent), same target and tolerance;
 * ``kernel``: the integrator kernel alone, RVE-substeps per second for 1e3 ... 1e6 RVEs;
 * ``baselines``: the same work (every RVE of the 0.8 mm grid advanced one year at osteoporotic PTH) with the
-  kernel, the vectorised NumPy twin (:func:`taichi_bone.integrators.advance_numpy`) and a SciPy ``solve_ivp``
-  per-RVE loop (run on a subset and scaled), errors against a tight Radau reference and the speed ratio at
-  equal accuracy;
+  kernel (default mprk22 at dt 0.25 d, and the high-accuracy configurations rk4 at dt 1 and 0.5 d of
+  :data:`KERNEL_CONFIGS`), the vectorised NumPy twin (:func:`taichi_bone.integrators.advance_numpy`) and SciPy
+  ``solve_ivp`` per-RVE loops from loose to tight tolerances (:data:`SCIPY_SETTINGS`; run on a subset and
+  scaled), errors against a tight Radau reference and, for each kernel configuration, the speed ratio to the
+  cheapest SciPy setting at least as accurate (equal accuracy);
 * ``peak``: the machine's float64 peak (NumPy matmul, Taichi FMA/div/exp/log throughput kernels) and the
   kernel's distance from it, using the operation count of :data:`FLOPS_PER_SUBSTEP` (docs/benchmarks.md).
 
@@ -370,13 +372,14 @@ def _rel_err(y_end, y0, ref_end):
     return float(np.max(np.abs((y_end[:, 4] - y0[:, 4]) - d_ref)) / max(np.max(np.abs(d_ref)), 1e-300))
 
 
-def _scipy_loop(y0s, prm, span, method, rtol):
+def _scipy_loop(y0s, prm, span, method, rtol, atol_factor=1e-2):
+    """solve_ivp per RVE with atol = rtol·atol_factor·|y0| per component; final states and total RHS evaluations."""
     from scipy.integrate import solve_ivp
 
     from . import cells as C
     out, nfev = [], 0
     for y in y0s:
-        atol = rtol * 1e-2 * np.maximum(np.abs(y), 1e-30)
+        atol = rtol * atol_factor * np.maximum(np.abs(y), 1e-30)
         sol = solve_ivp(lambda _t, u: C.rhs(u, 0.0, prm), (0.0, span), y, method=method, rtol=rtol, atol=atol)
         if not sol.success:
             raise RuntimeError(f"solve_ivp {method} rtol={rtol:g} failed: {sol.message}")
@@ -385,8 +388,61 @@ def _scipy_loop(y0s, prm, span, method, rtol):
     return np.array(out), nfev
 
 
+#: Kernel configurations of the equal-accuracy comparison: (scheme, dt [day], validity). The first is the
+#: default (the existing ``kernel_error`` / ``equal_accuracy`` summary refers to it).
+KERNEL_CONFIGS = (
+    ("mprk22", 0.25, "default; positivity-preserving, valid for both presets (paper, consistent)"),
+    ("rk4", 1.0, "explicit, no positivity guarantee; valid for the paper preset's mild stiffness only (consistent "
+                 "preset, disuse: 22 % error at dt = 1 d; unstable at dt = 2 d)"),
+    ("rk4", 0.5, "explicit, no positivity guarantee; paper preset (consistent preset, disuse: 5e-5 error at "
+                 "dt = 0.5 d)"),
+)
+
+#: SciPy per-RVE settings (method, rtol, atol factor: atol = rtol·factor·|y0|). The first eight are the
+#: original rows; the tight ones (rtol ≤ 1e-5, half-decade steps, two atol scalings) give the cheapest SciPy
+#: setting at least as accurate as the high-accuracy kernel configurations a fine enough grid to pick from.
+SCIPY_SETTINGS = (
+    ("RK45", 1e-3, 1e-2), ("RK45", 1e-5, 1e-2), ("LSODA", 1e-3, 1e-2), ("LSODA", 1e-6, 1e-2),
+    ("Radau", 1e-2, 1e-2), ("Radau", 1e-3, 1e-2), ("Radau", 1e-4, 1e-2), ("Radau", 1e-6, 1e-2),
+    ("Radau", 1e-5, 1e-2), ("Radau", 3e-6, 1e-2), ("Radau", 3e-7, 1e-2), ("Radau", 1e-7, 1e-2),
+    ("Radau", 1e-8, 1e-2), ("Radau", 1e-5, 1.0), ("Radau", 1e-6, 1.0), ("Radau", 1e-7, 1.0),
+    ("LSODA", 1e-5, 1e-2), ("LSODA", 3e-7, 1e-2), ("LSODA", 1e-7, 1e-2), ("LSODA", 1e-8, 1e-2),
+    ("LSODA", 1e-6, 1.0), ("LSODA", 1e-7, 1.0),
+)
+SCIPY_SETTINGS_QUICK = (("RK45", 1e-3, 1e-2), ("Radau", 1e-3, 1e-2), ("Radau", 1e-6, 1e-2))
+
+
+def _scipy_case(method: str, rtol: float, atol_factor: float) -> str:
+    atol = "" if atol_factor == 1e-2 else f" atol=rtol*{atol_factor:g}*|y0|"
+    return f"SciPy solve_ivp {method} rtol={rtol:g}{atol}, per-RVE loop"
+
+
+def _time_integrator(integ, y0, span, dt, repeats):
+    """Warm-up launch, then the median wall of ``repeats`` launches over the whole work; the last result."""
+    integ.advance(y0[:4], 0.0, 0, 1.0, dt)
+    times = []
+    for _ in range(repeats):
+        _sync()
+        t0 = time.perf_counter()
+        y = integ.advance(y0, 0.0, 0, span, dt)
+        _sync()
+        times.append(time.perf_counter() - t0)
+    return _median(times), y
+
+
+def _equal_accuracy(kern: dict, sp: list) -> dict:
+    """The cheapest SciPy setting with error ≤ the kernel's (or, if none, the most accurate: a lower bound)."""
+    good = [s for s in sp if s["error"] <= kern["error"]]
+    best = min(good, key=lambda s: s["t_scaled_s"]) if good else min(sp, key=lambda s: s["error"])
+    return {"scheme": kern["scheme"], "dt_day": kern["dt_day"], "kernel_s": kern["kernel_s"],
+            "kernel_error": kern["error"], "validity": kern["validity"], "method": best["method"],
+            "rtol": best["rtol"], "atol_factor": best["atol_factor"], "error": best["error"],
+            "scipy_s": best["t_scaled_s"], "ratio": best["t_scaled_s"] / kern["kernel_s"], "matched": bool(good)}
+
+
 def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) -> tuple[list, dict]:
-    """Kernel vs NumPy twin vs SciPy per-RVE loop on the same work, errors vs a tight Radau reference."""
+    """Kernel (mprk22 and rk4 configurations) vs NumPy twin vs SciPy per-RVE loop on the same work, errors vs a
+    tight Radau reference, and the speed ratio at equal accuracy for each kernel configuration."""
     from . import reference
     from .integrators import CellIntegrator, advance_numpy, substeps_for
     _, y0, prm, span, subset = _baseline_work(quick)
@@ -394,22 +450,15 @@ def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) 
     dt = 0.25
     nsteps = substeps_for(span, dt)[0]
     rve_years = n * span / _DAYS_PER_YEAR
+    repeats = 1 if quick else 3
     rows, out = [], {}
     # the tight reference on the subset
     t0 = time.perf_counter()
     ref = np.array([reference.reference_final(y0[i], prm, span, rtol=_REF_RTOL) for i in subset])
     t_ref = (time.perf_counter() - t0) / subset.size
-    # kernel: the whole work
+    # kernel: the whole work, the default scheme first
     integ = CellIntegrator(prm[None, :])
-    integ.advance(y0[:4], 0.0, 0, 1.0, dt)   # warm-up
-    times = []
-    for _ in range(1 if quick else 3):
-        _sync()
-        t0 = time.perf_counter()
-        yk = integ.advance(y0, 0.0, 0, span, dt)
-        _sync()
-        times.append(time.perf_counter() - t0)
-    t_kernel = _median(times)
+    t_kernel, yk = _time_integrator(integ, y0, span, dt, repeats)
     err_kernel = _rel_err(yk[subset], y0[subset], ref)
     err_k_half = _rel_err(integ.advance(y0[subset], 0.0, 0, span, dt / 2), y0[subset], ref)
     # NumPy twin: the whole work in the full run, a tenth of the substeps (scaled) in quick mode
@@ -422,39 +471,67 @@ def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) 
     rows.append(_row(env, commit, "baselines", f"Taichi kernel mprk22 dt={dt:g} d (all {n} RVEs, {span:g} d)",
                      run_s=t_kernel, metric="cost per RVE-year", value=t_kernel / rve_years * 1e6, unit="us",
                      note=f"rel. error {err_kernel:.2e} (dt/2: {err_k_half:.2e}) vs Radau rtol {_REF_RTOL:g}",
-                     error=err_kernel, error_half_dt=err_k_half, **base))
+                     error=err_kernel, error_half_dt=err_k_half, scheme="mprk22", **base))
+    kernels = [{"scheme": "mprk22", "dt_day": dt, "kernel_s": t_kernel, "error": err_kernel,
+                "n_substeps": nsteps, "validity": KERNEL_CONFIGS[0][2]}]
+    for scheme, dt_k, validity in KERNEL_CONFIGS[1:]:
+        t_k, y_k = _time_integrator(CellIntegrator(prm[None, :], scheme), y0, span, dt_k, repeats)
+        err_k = _rel_err(y_k[subset], y0[subset], ref)
+        ns_k = substeps_for(span, dt_k)[0]
+        kernels.append({"scheme": scheme, "dt_day": dt_k, "kernel_s": t_k, "error": err_k, "n_substeps": ns_k,
+                        "validity": validity})
+        rows.append(_row(env, commit, "baselines", f"Taichi kernel {scheme} dt={dt_k:g} d (all {n} RVEs, {span:g} d)",
+                         run_s=t_k, metric="cost per RVE-year", value=t_k / rve_years * 1e6, unit="us",
+                         note=f"rel. error {err_k:.2e} vs Radau rtol {_REF_RTOL:g}; {t_k / t_kernel:.2f}x the "
+                              f"mprk22 dt={dt:g} d time; {validity}",
+                         error=err_k, scheme=scheme, validity=validity,
+                         **{**base, "dt_day": dt_k, "n_substeps": ns_k}))
     rows.append(_row(env, commit, "baselines", f"NumPy advance_numpy mprk22 dt={dt:g} d (vectorised over RVEs)",
                      run_s=t_numpy, metric="cost per RVE-year", value=t_numpy / rve_years * 1e6, unit="us",
                      note=(f"same scheme, rel. error {err_numpy:.2e}; {t_numpy / t_kernel:.1f}x the kernel"
                            if span_np == span else f"ran {span_np:g} d, scaled x{span / span_np:g}; "
                                                    f"{t_numpy / t_kernel:.1f}x the kernel"),
                      error=err_numpy, ratio_vs_kernel=t_numpy / t_kernel, **base))
-    settings = ([("RK45", 1e-3), ("Radau", 1e-3)] if quick else
-                [("RK45", 1e-3), ("RK45", 1e-5), ("LSODA", 1e-3), ("LSODA", 1e-6), ("Radau", 1e-2),
-                 ("Radau", 1e-3), ("Radau", 1e-4), ("Radau", 1e-6)])
     sp = []
-    for method, rtol in settings:
-        t0 = time.perf_counter()
-        ys, nfev = _scipy_loop(y0[subset], prm, span, method, rtol)
-        per_rve = (time.perf_counter() - t0) / subset.size
+    for method, rtol, af in (SCIPY_SETTINGS_QUICK if quick else SCIPY_SETTINGS):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            ys, nfev = _scipy_loop(y0[subset], prm, span, method, rtol, af)
+            times.append((time.perf_counter() - t0) / subset.size)
+        per_rve = _median(times)
         err = _rel_err(ys, y0[subset], ref)
         t_scaled = per_rve * n
-        sp.append({"method": method, "rtol": rtol, "error": err, "s_per_rve": per_rve, "t_scaled_s": t_scaled,
-                   "ratio_vs_kernel": t_scaled / t_kernel, "nfev_per_rve": nfev / subset.size})
-        rows.append(_row(env, commit, "baselines", f"SciPy solve_ivp {method} rtol={rtol:g}, per-RVE loop",
+        sp.append({"method": method, "rtol": rtol, "atol_factor": af, "error": err, "s_per_rve": per_rve,
+                   "t_scaled_s": t_scaled, "ratio_vs_kernel": t_scaled / t_kernel, "nfev_per_rve": nfev / subset.size})
+        rows.append(_row(env, commit, "baselines", _scipy_case(method, rtol, af),
                          run_s=t_scaled, metric="cost per RVE-year", value=t_scaled / rve_years * 1e6, unit="us",
-                         note=f"ran {subset.size} RVEs, scaled x{n / subset.size:.1f}; rel. error {err:.2e}; "
-                              f"{t_scaled / t_kernel:.0f}x the kernel",
+                         note=f"ran {subset.size} RVEs (median of {repeats}), scaled x{n / subset.size:.1f}; "
+                              f"rel. error {err:.2e}; {nfev / subset.size:.0f} RHS evaluations per RVE; "
+                              f"{t_scaled / t_kernel:.0f}x the mprk22 kernel",
                          error=err, ratio_vs_kernel=t_scaled / t_kernel, nfev_per_rve=nfev / subset.size,
-                         **{**base, "dt_day": None, "n_substeps": None}))
-    # equal accuracy: the cheapest SciPy setting at least as accurate as the kernel at its default dt
-    good = [s for s in sp if s["error"] <= err_kernel]
-    best = min(good, key=lambda s: s["t_scaled_s"]) if good else min(sp, key=lambda s: s["error"])
+                         atol_factor=af, **{**base, "dt_day": None, "n_substeps": None}))
+    # equal accuracy: for each kernel configuration, the cheapest SciPy setting at least as accurate
+    eq = [_equal_accuracy(k, sp) for k in kernels]
+    for e, k in zip(eq, kernels):
+        sc = _scipy_case(e["method"], e["rtol"], e["atol_factor"]).replace("SciPy solve_ivp ", "").replace(
+            ", per-RVE loop", "")
+        rows.append(_row(env, commit, "baselines",
+                         f"equal accuracy: kernel {e['scheme']} dt={e['dt_day']:g} d vs cheapest SciPy with "
+                         f"error <= kernel's", run_s=e["kernel_s"], metric="SciPy time / kernel time",
+                         value=e["ratio"], unit="x",
+                         note=(f"{sc}: error {e['error']:.2e} {'<=' if e['matched'] else '>'} kernel "
+                               f"{e['kernel_error']:.2e}; {e['scipy_s']:.3g} s vs {e['kernel_s']:.3g} s"
+                               + ("" if e["matched"] else " (no SciPy setting as accurate: ratio is a lower bound)")
+                               + f"; {e['validity']}"),
+                         matched=e["matched"], **{**base, "dt_day": e["dt_day"], "n_substeps": k["n_substeps"]}))
+    ea0 = eq[0]
     out.update({"span_days": span, "n_rve": n, "subset": int(subset.size), "kernel_s": t_kernel,
                 "kernel_error": err_kernel, "numpy_s": t_numpy, "numpy_ratio": t_numpy / t_kernel, "scipy": sp,
-                "equal_accuracy": {"method": best["method"], "rtol": best["rtol"], "error": best["error"],
-                                   "ratio": best["ratio_vs_kernel"], "matched": bool(good)},
-                "reference_s_per_rve": t_ref})
+                "kernels": kernels,
+                "equal_accuracy": {"method": ea0["method"], "rtol": ea0["rtol"], "atol_factor": ea0["atol_factor"],
+                                   "error": ea0["error"], "ratio": ea0["ratio"], "matched": ea0["matched"]},
+                "equal_accuracy_by_kernel": eq, "reference_s_per_rve": t_ref})
     rk45 = [s for s in sp if s["method"] == "RK45"]
     if rk45:
         out["rk45_default_ratio"] = min(rk45, key=lambda s: s["t_scaled_s"])["ratio_vs_kernel"]
@@ -623,8 +700,20 @@ def _targets(summary: dict, quick: bool) -> list:
         t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy",
                   "value": ea["ratio"], "unit": "x", "met": bool(ea["ratio"] >= 1000 and ea["matched"]),
                   "applies": not quick,
-                  "detail": f"{ea['method']} rtol {ea['rtol']:g} (error {ea['error']:.2e} vs kernel "
-                            f"{b['kernel_error']:.2e})"})
+                  "detail": f"default mprk22 dt 0.25 d, valid for both presets: {ea['method']} rtol {ea['rtol']:g} "
+                            f"(error {ea['error']:.2e} vs kernel {b['kernel_error']:.2e})"})
+        alt = [e for e in b.get("equal_accuracy_by_kernel", [])[1:] if e["matched"]]
+        if alt:
+            best = max(alt, key=lambda e: e["ratio"])
+            t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy, high-accuracy "
+                                "kernel configuration (rk4; paper preset)",
+                      "value": best["ratio"], "unit": "x", "met": bool(best["ratio"] >= 1000),
+                      "applies": not quick,
+                      "detail": "; ".join(f"{e['scheme']} dt {e['dt_day']:g} d (error {e['kernel_error']:.2e}): "
+                                          f"{e['ratio']:.0f}x vs {e['method']} rtol {e['rtol']:g}"
+                                          + ("" if e["atol_factor"] == 1e-2 else f" atol x{e['atol_factor']:g}")
+                                          + f" (error {e['error']:.2e})" for e in alt)
+                                + f"; best {best['scheme']} dt {best['dt_day']:g} d: {best['validity']}"})
     g = summary.get("grid")
     if g is not None:
         t.append({"target": "cost per RVE-year flat within 20 % from 0.8 to 0.1 mm", "value": 100 * g["spread"],

@@ -224,6 +224,61 @@ def render_map(path, section: Section, grid, *, name: str = "", title: str = "",
     return save_figure(fig, path, caption or title)
 
 
+class MapAnimator:
+    """Frames of one field on a fixed figure, rendered by blitting.
+
+    The axes, outline style, labels and colour bar (fixed limits) are drawn once; each frame restores that
+    background and draws only the image, the outline, the neutral axis, the NC marker and the title, about
+    ten times faster than drawing a new figure per frame (what makes per-interval dumps cheap).
+    """
+
+    def __init__(self, section: Section, name: str, vmin: float, vmax: float, first_grid):
+        self.section = section
+        fig = new_figure(layout=None)
+        fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
+        ax = fig.add_subplot()
+        self.im = draw_map(ax, section, first_grid, name=name, vmin=vmin, vmax=vmax)
+        self.outline = ax.collections[0]
+        self.title = ax.set_title("", fontsize=10)
+        (self.nc,) = ax.plot([np.nan], [np.nan], marker="+", color="k", ms=9, mew=1.5)
+        for artist in (self.im, self.outline, self.title, self.nc):
+            artist.set_animated(True)
+        self.fig, self.ax = fig, ax
+        h = section.spacing_mm
+        ny, nz = section.shape
+        self.y = section.y0_mm + h * np.arange(ny)
+        self.z = section.z0_mm + h * np.arange(nz)
+        fig.canvas.draw()
+        self.background = fig.canvas.copy_from_bbox(fig.bbox)
+
+    def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None) -> Path:
+        """Write one frame as PNG and return its path."""
+        import imageio.v3 as iio
+
+        canvas, ax = self.fig.canvas, self.ax
+        canvas.restore_region(self.background)
+        self.im.set_data(np.ma.masked_invalid(_grid(self.section, grid)))
+        ax.draw_artist(self.im)
+        ax.draw_artist(self.outline)
+        if eps_xx is not None:
+            e = _grid(self.section, eps_xx)
+            fin = e[np.isfinite(e)]
+            if fin.size and fin.min() < 0 < fin.max():
+                cs = ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k",
+                                linewidths=1.0, linestyles="--")
+                ax.draw_artist(cs)
+                cs.remove()
+        if nc_mm is not None and all(np.isfinite(nc_mm)):
+            self.nc.set_data([nc_mm[1]], [nc_mm[0]])
+            ax.draw_artist(self.nc)
+        self.title.set_text(title)
+        ax.draw_artist(self.title)
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        iio.imwrite(p, np.asarray(canvas.buffer_rgba())[..., :3].copy(), extension=".png")
+        return p
+
+
 def _time_label(t_day: float) -> str:
     return f"t = {t_day / DAYS_PER_YEAR:.2f} yr ({t_day:g} d)"
 
@@ -239,7 +294,7 @@ def _derive(section: Section, fields: Mapping[str, Any], fbm0) -> dict:
 def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[str, Any], *, fbm0=None,
                   index: int | None = None, names: Sequence[str] = DEFAULT_FIELDS,
                   limits: Mapping[str, tuple[float, float]] | None = None, nc_mm=None,
-                  label: str = "") -> list[Path]:
+                  label: str = "", animators: dict | None = None) -> list[Path]:
     """Pictures of one snapshot of one member: ``out_dir/<field>/<field>_<index>.png``.
 
     Args:
@@ -254,6 +309,8 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
         limits: fixed ``{name: (vmin, vmax)}`` (default: :data:`STYLES`, missing limits from this snapshot).
         nc_mm: (y, z) of the normal force centre (mm).
         label: run label added to the titles (scenario, preset).
+        animators: a dict kept between calls (one :class:`MapAnimator` per field, fixed limits): frames
+            are then blitted instead of drawn from scratch.
 
     Returns:
         The PNG paths written.
@@ -271,8 +328,14 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
             continue
         lo, hi = (limits or {}).get(name) or limits_from_data(name, g)
         title = f"{name}  {_time_label(time_day)}" + (f"\n{label}" if label else "")
-        paths.append(render_map(out / name / f"{name}_{tag}.png", section, g, name=name, vmin=lo, vmax=hi,
-                                eps_xx=eps, nc_mm=nc_mm, title=title))
+        path = out / name / f"{name}_{tag}.png"
+        if animators is None:
+            paths.append(render_map(path, section, g, name=name, vmin=lo, vmax=hi, eps_xx=eps, nc_mm=nc_mm,
+                                    title=title))
+        else:
+            if name not in animators:
+                animators[name] = MapAnimator(section, name, lo, hi, g)
+            paths.append(animators[name].frame(path, g, title=title, eps_xx=eps, nc_mm=nc_mm))
     return paths
 
 
@@ -324,6 +387,7 @@ class SnapshotDumper:
         self.count = 0
         self._pending = None
         self.gifs: dict[str, Path] = {}
+        self._animators: dict = {}
 
     def __call__(self, snap) -> list[Path]:
         """Picture ``snap`` (an object with ``time_day``, ``fields`` {name: (K, n)}, ``series`` {name: (K,)}
@@ -348,7 +412,8 @@ class SnapshotDumper:
             if name in data and name not in self.limits and np.isfinite(np.asarray(data[name], float)).any():
                 self.limits[name] = limits_from_data(name, data[name])
         paths = dump_snapshot(self.out_dir, self.section, float(snap.time_day), data, fbm0=self.fbm0,
-                              index=self.count, names=self.names, limits=self.limits, nc_mm=nc, label=self.label)
+                              index=self.count, names=self.names, limits=self.limits, nc_mm=nc, label=self.label,
+                              animators=self._animators)
         for p in paths:
             self.frames.setdefault(p.parent.name, []).append(p)
         self.count += 1

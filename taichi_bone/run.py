@@ -96,7 +96,10 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
     dumper = None
     if dumps:
         from . import fielddump
-        dumper = fielddump.SnapshotDumper(dump_dir, section, fbm0=sim.fbm0)
+        # mu (what the cells feel) equals mu_micro or mu_tissue of the selected stimulus: picture the two kinds
+        dumper = fielddump.SnapshotDumper(dump_dir, section, fbm0=sim.fbm0,
+                                          names=("fbm", "fbm_change", "mu_micro", "mu_tissue", "chi_per_day"),
+                                          label=f"{scenario.name}, preset {','.join(desc['presets'])}")
 
     def on_snapshot(snap):
         if resume and snap.time_day <= start_day + 1e-9:

@@ -32,8 +32,8 @@ from .scenarios import Scenario
 from .section import Section
 
 STATE_NAMES = ("OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "fbm")
-FIELD_NAMES = ("fbm", "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "mu", "chi_per_day", "psi_micro_GPa",
-               "psi_tissue_GPa", "eps_xx")
+FIELD_NAMES = ("fbm", "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "mu", "mu_micro", "mu_tissue", "chi_per_day",
+               "psi_micro_GPa", "psi_tissue_GPa", "eps_xx")
 SERIES_NAMES = ("bone_area_mm2", "load_factor", "PTH_pM", "y_nc_mm", "z_nc_mm", "eps1", "kappa2_per_m",
                 "kappa3_per_m")
 
@@ -130,7 +130,8 @@ class Simulation:
             sol = self._beam(k, load_factor=1.0, fbm=fbm0)
             self.beam0.append(sol)
             self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
-        self.mu = np.zeros((self.K, self.n))
+        self.mu = np.zeros((self.K, self.n))          # the stimulus the cells feel (frozen per interval)
+        self.mu_kinds = {"micro": np.zeros((self.K, self.n)), "tissue": np.zeros((self.K, self.n))}  # both, reported
         self.scheme = num.scheme
         self.dt_day = num.dt_day
         self.n_substeps_done = 0
@@ -146,12 +147,9 @@ class Simulation:
         p = self.members[k]
         sol = self._beam(k, self.scenario.load_at(self.t_day))
         self._last_beam[k] = sol
-        kind = p.stimulus.kind
-        if kind == "none":
-            self.mu[k] = 0.0
-        else:
-            psi = sol.psi_micro_GPa if kind == "micro" else sol.psi_tissue_GPa
-            self.mu[k] = stimulus.stimulus_mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
+        for kind, psi in (("micro", sol.psi_micro_GPa), ("tissue", sol.psi_tissue_GPa)):
+            self.mu_kinds[kind][k] = stimulus.stimulus_mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
+        self.mu[k] = 0.0 if p.stimulus.kind == "none" else self.mu_kinds[p.stimulus.kind][k]
 
     # ----------------------------------------------------------------------------------------- schedule
     def mechanics_times(self, k: int) -> np.ndarray:
@@ -187,6 +185,8 @@ class Simulation:
         f = {name: self.state[:, :, i].copy() for i, name in enumerate(STATE_NAMES) if name != "fbm"}
         f["fbm"] = self.state[:, :, 4].copy()
         f["mu"] = self.mu.copy()
+        f["mu_micro"] = self.mu_kinds["micro"].copy()
+        f["mu_tissue"] = self.mu_kinds["tissue"].copy()
         f["chi_per_day"] = np.stack([cells.turnover_rate(self.state[k], cells.pack_parameters(p))
                                      for k, p in enumerate(self.members)])
         f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
@@ -230,7 +230,7 @@ class Simulation:
         mech = [set(np.round(self.mechanics_times(k), 9).tolist()) for k in range(self.K)]
         times, areas, snaps = [], [], []
         compile_s = 0.0
-        for _i, t in enumerate(events):
+        for t in events:
             if t < start_day - 1e-9:
                 continue
             if t > self.t_day + 1e-9:
@@ -272,6 +272,9 @@ class Simulation:
         for i, name in enumerate(STATE_NAMES):
             self.state[:, :, i] = fields[name]
         self.mu[:] = fields["mu"]
+        for kind in self.mu_kinds:
+            if f"mu_{kind}" in fields:
+                self.mu_kinds[kind][:] = fields[f"mu_{kind}"]
         self.t_day = float(t_day)
 
     def describe(self) -> dict:

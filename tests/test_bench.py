@@ -57,10 +57,29 @@ def test_quick_report_contents(quick_report):
     b = s["baselines"]
     assert 0 < b["kernel_error"] < 0.05
     assert b["equal_accuracy"]["ratio"] > 0
+    # equal accuracy for every kernel configuration; rk4 is more accurate than mprk22 and converges with dt
+    eq = b["equal_accuracy_by_kernel"]
+    assert [(e["scheme"], e["dt_day"]) for e in eq] == [(c[0], c[1]) for c in bench.KERNEL_CONFIGS]
+    assert eq[0]["ratio"] == b["equal_accuracy"]["ratio"] and eq[0]["kernel_error"] == b["kernel_error"]
+    by = {(e["scheme"], e["dt_day"]): e for e in eq}
+    assert by[("rk4", 0.5)]["kernel_error"] < by[("rk4", 1.0)]["kernel_error"] < b["kernel_error"]
+    for e in eq:
+        assert e["ratio"] > 0 and e["kernel_s"] > 0 and e["validity"]
+        if e["matched"]:
+            assert e["error"] <= e["kernel_error"]
+            cheaper = [s for s in b["scipy"] if s["t_scaled_s"] < e["scipy_s"]]
+            assert all(s["error"] > e["kernel_error"] for s in cheaper)
+        else:
+            assert all(s["error"] > e["kernel_error"] for s in b["scipy"])
+    cases = {r["case"] for r in report["rows"] if r["group"] == "baselines"}
+    assert {"Taichi kernel rk4 dt=1 d (all 877 RVEs, 30 d)", "Taichi kernel rk4 dt=0.5 d (all 877 RVEs, 30 d)",
+            "SciPy solve_ivp Radau rtol=1e-06, per-RVE loop"} <= cases
+    assert sum(c.startswith("equal accuracy: kernel ") for c in cases) == len(bench.KERNEL_CONFIGS)
     pk = s["peak"]
     assert pk["flops_total"] == sum(bench.FLOPS_PER_SUBSTEP.values())
     assert pk["predicted_ns_per_rve_substep"] > 0 and pk["kernel_ns_per_rve_substep"] > 0
-    assert len(report["targets"]) == 4 and all(not t["applies"] for t in report["targets"])
+    n_targets = 5 if any(e["matched"] for e in eq[1:]) else 4
+    assert len(report["targets"]) == n_targets and all(not t["applies"] for t in report["targets"])
 
 
 def test_format_report_prints_table(quick_report):
