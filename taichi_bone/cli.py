@@ -153,14 +153,21 @@ def cmd_study(args):
     _init(args, cfg)
     section = _section_from(cfg)
     out = Path(args.out)
+    from .run import _progress_bar
+    years = args.years or 40.0
+    bar, update = _progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
     if args.which == "dt-mech":
-        r = studies.dt_mech_study(section, cfg.params, years=args.years or 40.0, fbm_cap=_cap(cfg))
+        r = studies.dt_mech_study(section, cfg.params, years=years, fbm_cap=_cap(cfg), progress=update)
+        if bar is not None:
+            bar.close()
         _write_json(out / "study_dt_mech.json", r)
         for d, loss, dev in zip(r["dt_mech_day"], r["final_loss"], r["deviation_from_shortest_relative"]):
             _say(args, f"dt_mech {d:7.1f} d: {r['years']:g}-year loss {100 * loss:.3f} % "
                        f"(deviation from 250 d: {100 * dev:.2f} % of the loss)")
     else:
-        rec, sim = studies.stimulus_comparison(section, cfg.params, years=args.years or 40.0, fbm_cap=_cap(cfg))
+        rec, sim = studies.stimulus_comparison(section, cfg.params, years=years, fbm_cap=_cap(cfg), progress=update)
+        if bar is not None:
+            bar.close()
         rel = rec.relative_area_change()
         r = {"labels": rec.labels, "times_day": rec.times_day.tolist(), "relative_area_change": rel.tolist(),
              "preset": cfg.params.preset, "sites": {}}

@@ -31,7 +31,7 @@ def nearest_node(section: Section, y_mm: float, z_mm: float, relative_to_nc: tup
 
 def dt_mech_study(section: Section, params: ModelParams, dt_mech_days: Sequence[float] = (250.0, YEAR, 2 * YEAR,
                   5 * YEAR, 10 * YEAR), years: float = 40.0, kind: str = "micro", probe_mm=(0.0, -10.0),
-                  fbm_cap: float | None = None, scenario: Scenario | None = None) -> dict:
+                  fbm_cap: float | None = None, scenario: Scenario | None = None, progress=None) -> dict:
     """Appendix B: osteoporosis with feedback for each mechanics update interval, in one ensemble."""
     base = params.with_values(stimulus={"kind": kind})
     members = [base.with_values(numerics={"dt_mech_day": float(d)}) for d in dt_mech_days]
@@ -41,7 +41,7 @@ def dt_mech_study(section: Section, params: ModelParams, dt_mech_days: Sequence[
     nc = (sim.beam0[0].y_nc_mm, sim.beam0[0].z_nc_mm)
     probe = nearest_node(section, probe_mm[0], probe_mm[1], nc)
     probe_series = []
-    rec = sim.run(on_snapshot=lambda s: probe_series.append(s.fields["fbm"][:, probe].copy()))
+    rec = sim.run(on_snapshot=lambda s: probe_series.append(s.fields["fbm"][:, probe].copy()), progress=progress)
     rel = rec.relative_area_change()
     final = rel[:, -1]
     ref_i = int(np.argmin(dt_mech_days))
@@ -57,12 +57,12 @@ def dt_mech_study(section: Section, params: ModelParams, dt_mech_days: Sequence[
 
 
 def stimulus_comparison(section: Section, params: ModelParams, kinds: Sequence[str] = ("none", "micro", "tissue"),
-                        years: float = 40.0, fbm_cap: float | None = None, keep_fields: bool = True
-                        ) -> tuple[RunRecord, Simulation]:
+                        years: float = 40.0, fbm_cap: float | None = None, keep_fields: bool = True,
+                        progress=None) -> tuple[RunRecord, Simulation]:
     """Osteoporosis over ``years`` for each stimulus kind, in one ensemble (paper Figs. 6-8)."""
     members = [params.with_values(stimulus={"kind": k}) for k in kinds]
     sim = Simulation(section, members, osteoporosis(years), labels=list(kinds), fbm_cap=fbm_cap)
-    rec = sim.run(keep_fields=keep_fields)
+    rec = sim.run(keep_fields=keep_fields, progress=progress)
     return rec, sim
 
 
