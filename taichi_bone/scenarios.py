@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 from .errors import BadInput
 from .params import ModelParams
@@ -179,12 +179,3 @@ def load_scenario(name_or_path: str) -> Scenario:
     except Exception as exc:
         raise BadInput(f"cannot read scenario file {p}: {exc}") from None
     return Scenario.from_dict(data.get("scenario", data))
-
-
-@dataclass(frozen=True)
-class Member:
-    """One ensemble member: its parameters and a label (for calibrations and studies)."""
-
-    params: ModelParams
-    label: str = ""
-    meta: dict = field(default_factory=dict)

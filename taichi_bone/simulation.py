@@ -32,10 +32,6 @@ from .scenarios import Scenario
 from .section import Section
 
 STATE_NAMES = ("OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "fbm")
-FIELD_NAMES = ("fbm", "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "mu", "mu_micro", "mu_tissue", "chi_per_day",
-               "psi_micro_GPa", "psi_tissue_GPa", "eps_xx")
-SERIES_NAMES = ("bone_area_mm2", "load_factor", "PTH_pM", "y_nc_mm", "z_nc_mm", "eps1", "kappa2_per_m",
-                "kappa3_per_m")
 
 
 @dataclass
