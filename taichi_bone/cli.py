@@ -115,28 +115,36 @@ def cmd_run(args):
     return 0
 
 
-def cmd_calibrate(args):
-    from . import calibration
+def _setup(args):
+    """Resolved configuration, Taichi runtime and section: the common start of the model commands."""
     cfg = _resolve(args, _flag_sets(args))
     _init(args, cfg)
-    section = _section_from(cfg)
+    return cfg, _section_from(cfg)
+
+
+def cmd_calibrate(args):
+    import dataclasses
+
+    from . import calibration
+    cfg, section = _setup(args)
     out = Path(args.out)
-    results = {}
+    params = cfg.params   # fitted values feed forward: the lambda study uses the fitted kappa
     which = ["pth", "kappa-micro", "kappa-tissue", "lambda"] if args.what == "all" else [args.what]
     for w in which:
         if w == "pth":
-            r = calibration.calibrate_pth(section, cfg.params, target_loss=args.target or 0.01,
+            r = calibration.calibrate_pth(section, params, target_loss=args.target or 0.01,
                                           window_days=args.window_days or 365.0, method=args.method,
                                           fbm_cap=_cap(cfg))
+            params = params.with_values(hormones={"PTH_osteoporosis_pM": r.fitted})
         elif w.startswith("kappa"):
             kind = w.split("-", 1)[1]
-            r = calibration.calibrate_kappa(section, cfg.params, kind=kind, target_loss=args.target or 0.018,
+            r = calibration.calibrate_kappa(section, params, kind=kind, target_loss=args.target or 0.018,
                                             window_days=args.window_days or 182.5, method=args.method,
                                             fbm_cap=_cap(cfg))
+            params = params.with_values(stimulus={f"kappa_{kind}_pM_per_day": r.fitted})
         else:
-            r = calibration.lambda_study(section, cfg.params, fbm_cap=_cap(cfg))
+            r = calibration.lambda_study(section, params, fbm_cap=_cap(cfg))
         d = r.to_dict() if hasattr(r, "to_dict") else r
-        results[w] = d
         _write_json(out / f"calibration_{w}.json", d)
         if hasattr(r, "fitted"):
             _say(args, f"{w}: fitted {r.quantity} = {r.fitted:.6g} {r.unit} (achieved {100 * r.achieved:.4f} % for a "
@@ -144,14 +152,16 @@ def cmd_calibrate(args):
         else:
             _say(args, "lambda study: " + ", ".join(f"λ={lam:g}: gain {100 * g:+.3f} %" for lam, g in
                                                     zip(d["lambda"], d["gain_after_reloading"])))
+    calibrated = dataclasses.replace(cfg, params=params)
+    calibrated.write(out / "calibrated.toml")
+    _say(args, f"wrote {out / 'calibrated.toml'}: rerun with it, e.g. taichi-bone run osteoporosis --config "
+               f"{out / 'calibrated.toml'}")
     return 0
 
 
 def cmd_study(args):
     from . import studies
-    cfg = _resolve(args, _flag_sets(args))
-    _init(args, cfg)
-    section = _section_from(cfg)
+    cfg, section = _setup(args)
     out = Path(args.out)
     from .run import _progress_bar
     years = args.years or 40.0
@@ -257,10 +267,9 @@ def cmd_generate_scan(args):
 
 
 def cmd_figures(args):
-    cfg = _resolve(args, _flag_sets(args))
-    _init(args, cfg)
     from . import figures
-    index = figures.make_all(Path(args.out), cfg.params, section=_section_from(cfg), years=args.years or 40.0,
+    cfg, section = _setup(args)
+    index = figures.make_all(Path(args.out), cfg.params, section=section, years=args.years or 40.0,
                              quick=args.quick, fbm_cap=_cap(cfg), progress=not args.quiet)
     _say(args, f"wrote {index}")
     return 0

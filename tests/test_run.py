@@ -107,6 +107,12 @@ def test_calibrate_and_study_commands_write_json(tmp_path):
     assert rc == 0
     r = json.loads((tmp_path / "calibration_pth.json").read_text())
     assert r["quantity"] == "PTH_osteoporosis_pM" and abs(r["achieved"] - 0.01) < 1e-4 and r["preset"] == "paper"
+    # the calibrated configuration reruns to the target
+    rc = cli.main(["run", "osteoporosis", "--config", str(tmp_path / "calibrated.toml"), "--years", "1",
+                   "--out", str(tmp_path / "run"), "--quiet", "--no-dumps"])
+    assert rc == 0
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert abs(-s["relative_area_change_first_year"][0] - 0.01) < 1e-4
 
 
 def test_mechanics_command_on_an_npy_grid(tmp_path):
