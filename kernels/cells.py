@@ -255,6 +255,10 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
         scheme: 0 mprk22, 1 rk4, 2 si_euler (compile-time constant).
         flags: (n,) int32 output; 0 if every substep was fine, else ``8·substep + reason``.
     """
+    # Small blocks balance the threads on small sections: each RVE costs thousands of substeps, so the
+    # scheduling overhead of many blocks is nil, while Taichi's default blocks left one of two threads idle
+    # for part of a launch with ~700-900 RVEs (measured 93 -> 65 ns per RVE-substep on 707 RVEs; 45 at 1e4+).
+    ti.loop_config(block_dim=16)
     for i in range(state.shape[0]):
         c = load_consts(params, member[i], mu[i])
         y = vec5(0.0)
