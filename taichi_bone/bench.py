@@ -32,6 +32,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -156,8 +157,10 @@ def run_child(task: str, spec: dict, arch: str, precision: str, threads: int | N
     env.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     env.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
     t0 = time.perf_counter()
+    # cwd outside the source tree: `python -m` puts the cwd first on sys.path, and a checkout's taichi_bone/
+    # folder (without kernels/, which is installed as taichi_bone.kernels) would shadow the installed package
     proc = subprocess.run([sys.executable, "-m", "taichi_bone.bench", "--child", payload], capture_output=True,
-                          text=True, timeout=timeout_s, env=env, check=False)
+                          text=True, timeout=timeout_s, env=env, check=False, cwd=tempfile.gettempdir())
     wall = time.perf_counter() - t0
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:

@@ -130,7 +130,7 @@ def test_killed_process_leaves_a_readable_file(tmp_path):
     with open(__file__, encoding="utf-8") as f:
         src = f.read()
     helper.write_text(src[: src.index("ATTRS =")], encoding="utf-8")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=tmp_path)
     with xr.open_dataset(path) as ds:
         np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
         assert np.isfinite(ds["fbm"].values[0, 1][disk_section().mask]).all()
