@@ -56,11 +56,13 @@ Consts = ti.types.struct(
 
 @ti.func
 def pi_act(x):
+    """Activator function π_act(x) = x/(1+x) (MODEL_SPEC §1)."""
     return x / (1.0 + x)
 
 
 @ti.func
 def pi_rep(x):
+    """Repressor function π_rep(x) = 1/(1+x) (MODEL_SPEC §1)."""
     return 1.0 / (1.0 + x)
 
 
@@ -188,6 +190,7 @@ def patankar(num, dloss, w, floor):
 
 @ti.func
 def finite(y):
+    """True when every component of the state vector is finite."""
     ok = True
     for j in ti.static(range(5)):
         if ti.math.isnan(y[j]) or ti.math.isinf(y[j]):
@@ -197,6 +200,7 @@ def finite(y):
 
 @ti.func
 def clip_state(y):
+    """Clip fbm to [0, 1] and the cells to >= 0 after a substep (MODEL_SPEC §4)."""
     out = y
     for j in ti.static(range(4)):
         out[j] = ti.max(y[j], 0.0)

@@ -268,6 +268,7 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
 
 # ================================================================================================ calibration
 def bench_calibration(env, commit, quick: bool) -> tuple[list, dict]:
+    """Batched (ensemble) against sequential (Brent) P_PTH^OP calibration on the same target and tolerance."""
     from . import params as P
     from .calibration import calibrate_pth
     from .scan import bundled_section

@@ -309,6 +309,7 @@ def cmd_config(args):
 
 # ---------------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every subcommand (their help texts are the user documentation)."""
     ap = argparse.ArgumentParser(prog="taichi-bone", description=(
         "Femur mid-shaft bone remodelling (Lerebours et al. 2016) on Taichi kernels: scans to fbm grids, "
         "micromechanics and beam theory, cell population dynamics, calibrations and the paper's studies."),
@@ -420,6 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+
+
+    """Entry point of the ``taichi-bone`` console script; returns the exit code (0, 1 or 2)."""
     from .errors import BadInput, UnstableStep
     ap = build_parser()
     args = ap.parse_args(argv)

@@ -56,6 +56,9 @@ def substeps_for(t_span_days: float, dt_day: float) -> tuple[int, float]:
 
 
 def scheme_code(scheme: str) -> int:
+
+
+    """The kernel's compile-time code of a scheme name; unknown names raise ``BadInput``."""
     if scheme not in SCHEME_CODES:
         raise BadInput(f"unknown integration scheme {scheme!r}; choose one of {list(SCHEMES)}.")
     return SCHEME_CODES[scheme]

@@ -111,6 +111,9 @@ def current() -> RuntimeInfo:
 
 
 def is_initialised() -> bool:
+
+
+    """Whether :func:`init` has run in this process."""
     return _current is not None
 
 
