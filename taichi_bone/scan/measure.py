@@ -138,3 +138,175 @@ def checklist(scan, canals: bool = True) -> dict:
         out["pores"] = pores(scan)
     out["true_porosity"] = porosity(scan, scan.bone_true)["whole"]
     return out
+
+
+# ---------------------------------------------------------------- images other than the generator's own
+# (SCAN_RECIPE §7 loader round trips, B1 and §5 seed stability); a pixel grid is given by its shape, its
+# pixel size and the (row, col) position of the generator's origin.
+
+
+def generator_origin_rc(n: int, factor: int = 1) -> tuple[float, float]:
+    """(row, col) of the generator's origin in an ``n``-pixel generator image block-averaged by ``factor``.
+
+    Block (i, j) of :func:`block_average` covers the generator pixels ``factor·i … factor·i + factor − 1``,
+    so its centre sits at generator index ``factor·i + (factor − 1)/2``.
+    """
+    c = ((n - 1) / 2.0 - (factor - 1) / 2.0) / factor
+    return c, c
+
+
+def block_average(img: np.ndarray, factor: int) -> np.ndarray:
+    """Mean over ``factor × factor`` pixel blocks (trailing rows/columns that do not fill a block are dropped).
+
+    Emulates a coarser scan of the same object (SCAN_RECIPE §6.2). Returns (H//factor, W//factor) float64.
+    """
+    k = int(factor)
+    if k < 1:
+        raise ValueError(f"block factor must be >= 1, got {factor!r}")
+    rows, cols = img.shape[0] // k, img.shape[1] // k
+    a = np.asarray(img[:rows * k, :cols * k], dtype=np.float64)
+    return a.reshape(rows, k, cols, k).mean(axis=(1, 3))
+
+
+def masks_on_grid(anatomy, shape, pixel_mm: float, origin_rc) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic (M, Med) at the pixel centres of an image grid (generator frame, origin at ``origin_rc``)."""
+    y = (np.arange(shape[1]) - origin_rc[1]) * pixel_mm
+    z = (origin_rc[0] - np.arange(shape[0])) * pixel_mm
+    return anatomy.masks(y[None, :], z[:, None])
+
+
+def cortical_porosity(bone: np.ndarray, cortex: np.ndarray) -> float:
+    """Whole-cortex porosity 1 − bone/pixels inside ``cortex`` (SCAN_RECIPE §8.1), as a fraction."""
+    return float(1.0 - np.count_nonzero(bone & cortex) / np.count_nonzero(cortex))
+
+
+def section_fbm_stats(section, anatomy) -> dict:
+    """F1–F3 of any Section (e.g. one loaded from a grey image) at its nodes in the analytic Cortex.
+
+    The section's model frame (y AP, z ML) must share the generator's origin; the Cortex test is the
+    analytic contour of ``anatomy`` at the node positions (as :func:`fbm_stats` does for the generator).
+    """
+    f, ym, zm = section.nodes()
+    m, med = anatomy.masks(zm, ym)
+    fc = f[m & ~med]
+    return {"n_cortical": int(fc.size), "mean": float(fc.mean()), "p5": float(np.percentile(fc, 5)),
+            "min": float(fc.min())}
+
+
+# ---------------------------------------------------------------- C7: FEXHIP-like windows (§8.1)
+
+
+def _component_shapes(lab: np.ndarray, n: int):
+    """Pixel count and second-moment eigenvalues (λ₁ ≥ λ₂, px², pixel-box corrected) of labels 1..n."""
+    idx = lab.ravel()
+    rr, cc = np.indices(lab.shape)
+
+    def w(a):
+        return np.bincount(idx, a.ravel().astype(np.float64), minlength=n + 1)[1:]
+
+    cnt = np.bincount(idx, minlength=n + 1)[1:].astype(np.float64)
+    mr, mc = w(rr) / cnt, w(cc) / cnt
+    vrr = w(rr * rr) / cnt - mr ** 2 + 1 / 12
+    vcc = w(cc * cc) / cnt - mc ** 2 + 1 / 12
+    vrc = w(rr * cc) / cnt - mr * mc
+    tr, det = vrr + vcc, vrr * vcc - vrc ** 2
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    return cnt, tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
+
+
+def fexhip_windows(bone: np.ndarray, cortex: np.ndarray, pixel_mm: float, window_mm: float = 0.5,
+                   bvtv_min: float = 0.88, min_deq_um: float = 10.0) -> dict:
+    """FEXHIP-like window statistics (SCAN_RECIPE §8.1, C7 of §8.2).
+
+    The image is tiled from its top-left corner with square windows of ``round(window_mm/h)`` pixels.
+    Windows lying wholly in ``cortex`` with BV/TV > ``bvtv_min`` are kept. In each, the interior canals
+    are the 4-connected pore components (¬bone) with d_eq ≥ ``min_deq_um`` that do not touch the window
+    edge. Per window: area fraction = pore pixels / window pixels (all pores, = 1 − BV/TV), canals/mm² =
+    interior canals / window area, and (windows with at least one interior canal) the mean canal area
+    and the mean major / minor axis (4√λ of the second central moments).
+
+    Args:
+        bone, cortex: (H, W) bool images (binarised bone, Cortex mask).
+        pixel_mm: pixel size (mm).
+    Returns:
+        dict with the medians over windows ('area_fraction', 'canals_per_mm2', 'mean_canal_area_um2',
+        'mean_major_um', 'mean_minor_um'), 'n_windows', 'n_windows_with_canals', 'window_mm' (the side
+        actually used) and the per-window arrays under 'per_window'.
+    """
+    k = max(1, int(round(window_mm / pixel_mm)))
+    rows, cols = bone.shape[0] // k, bone.shape[1] // k
+    b = bone[:rows * k, :cols * k].reshape(rows, k, cols, k).swapaxes(1, 2)   # (rows, cols, k, k)
+    c = cortex[:rows * k, :cols * k].reshape(rows, k, cols, k).swapaxes(1, 2)
+    bvtv = b.mean(axis=(2, 3))
+    keep = c.all(axis=(2, 3)) & (bvtv > bvtv_min)
+    win_area_mm2 = (k * pixel_mm) ** 2
+    px_um2 = (pixel_mm * 1e3) ** 2
+    min_px = np.pi * (0.5 * min_deq_um) ** 2 / px_um2          # d_eq >= min_deq  <=>  area >= π(d/2)²
+    edge = np.zeros((k, k), bool)
+    edge[[0, -1], :] = True
+    edge[:, [0, -1]] = True
+    frac, dens, mean_area, major, minor = [], [], [], [], []
+    for i, j in zip(*np.nonzero(keep)):
+        pore = ~b[i, j]
+        frac.append(pore.mean())
+        lab, n = ndimage.label(pore)
+        if n == 0:
+            dens.append(0.0)
+            continue
+        cnt, l1, l2 = _component_shapes(lab, n)
+        touching = np.zeros(n + 1, bool)
+        touching[lab[edge]] = True
+        ok = ~touching[1:] & (cnt >= min_px - 1e-9)
+        dens.append(ok.sum() / win_area_mm2)
+        if ok.any():
+            mean_area.append(cnt[ok].mean() * px_um2)
+            major.append(np.mean(4.0 * np.sqrt(l1[ok])) * pixel_mm * 1e3)
+            minor.append(np.mean(4.0 * np.sqrt(l2[ok])) * pixel_mm * 1e3)
+    per = {"area_fraction": np.asarray(frac), "canals_per_mm2": np.asarray(dens),
+           "mean_canal_area_um2": np.asarray(mean_area), "mean_major_um": np.asarray(major),
+           "mean_minor_um": np.asarray(minor)}
+    med = {key: (float(np.median(v)) if v.size else float("nan")) for key, v in per.items()}
+    return {**med, "n_windows": int(keep.sum()), "n_windows_with_canals": len(mean_area),
+            "window_mm": k * pixel_mm, "per_window": per}
+
+
+# ---------------------------------------------------------------- §5 seed stability across resolutions
+
+
+def boundary_pixels(mask: np.ndarray) -> np.ndarray:
+    """Pixels whose 3×3 neighbourhood is not uniform (the mask's inner and outer edge pixels)."""
+    st = np.ones((3, 3), bool)
+    return ndimage.binary_dilation(mask, st) & ~ndimage.binary_erosion(mask, st, border_value=1)
+
+
+def nearest_on_grid(fine: np.ndarray, fine_mm: float, coarse_shape, coarse_mm: float) -> np.ndarray:
+    """Sample a centred fine image at the pixel centres of a centred coarse grid (nearest fine pixel)."""
+    def ix(n_c, n_f):
+        pos = (np.arange(n_c) - (n_c - 1) / 2.0) * coarse_mm / fine_mm + (n_f - 1) / 2.0
+        return np.clip(np.rint(pos).astype(np.int64), 0, n_f - 1)
+    return fine[np.ix_(ix(coarse_shape[0], fine.shape[0]), ix(coarse_shape[1], fine.shape[1]))]
+
+
+def mask_agreement(fine: np.ndarray, fine_mm: float, coarse: np.ndarray, coarse_mm: float) -> dict:
+    """Compare one mask generated at two pixel sizes (both centred on the generator origin).
+
+    The fine mask is read at the coarse pixel centres (nearest fine pixel, at most h_fine/√2 away), so a
+    pixelisation difference can only sit where the coarse mask's 3×3 neighbourhood changes.
+    Returns counts of mismatching pixels, of those off the coarse mask's boundary, and the fractions.
+    """
+    f = nearest_on_grid(fine, fine_mm, coarse.shape, coarse_mm)
+    bnd = boundary_pixels(coarse)
+    mis = f != coarse
+    n_mis = int(mis.sum())
+    off = int((mis & ~bnd).sum())
+    return {"n_mismatch": n_mis, "n_off_boundary": off, "n_boundary": int(bnd.sum()),
+            "mismatch_fraction": n_mis / coarse.size, "mismatch_fraction_of_boundary": n_mis / max(int(bnd.sum()), 1),
+            "off_boundary_fraction": off / max(n_mis, 1)}
+
+
+def site_agreement(a, b) -> float:
+    """Share of the sites of table ``a`` found with identical position and attributes in table ``b``."""
+    keys = ("y", "z", "radius", "aspect", "angle", "kind", "volkmann")
+    rows_a = set(zip(*(np.asarray(getattr(a, k)).tolist() for k in keys)))
+    rows_b = set(zip(*(np.asarray(getattr(b, k)).tolist() for k in keys)))
+    return len(rows_a & rows_b) / max(len(rows_a), 1)
