@@ -1,6 +1,7 @@
 """Lint (ruff, rules in pyproject.toml) as part of the test suite, so CI enforces it."""
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -9,7 +10,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_ruff_clean():
-    ruff = shutil.which("ruff")
+    beside = Path(sys.executable).parent / "ruff"     # the venv's ruff, even when the venv is not activated
+    ruff = str(beside) if beside.exists() else shutil.which("ruff")
     if ruff is None:
         pytest.skip("ruff is not installed (pip install '.[test]')")
     r = subprocess.run([ruff, "check", "taichi_bone", "kernels", "tests", "scripts"], cwd=ROOT,
