@@ -1,0 +1,6 @@
+"""Taichi kernels of taichi-bone (installed from the top-level ``kernels/`` folder as ``taichi_bone.kernels``).
+
+* ``cells``: the cell population / fbm substep kernel (MODEL_SPEC §2-§6, §11);
+* ``mechanics``: Mori-Tanaka homogenisation, deterministic section sums and SEDs (MODEL_SPEC §7-§8);
+* ``stimulus``: the mechanical stimulus and its couplings (MODEL_SPEC §9).
+"""

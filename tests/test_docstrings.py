@@ -9,6 +9,7 @@ import pkgutil
 import taichi_bone
 
 MODULES = sorted({f"taichi_bone.{m.name}" for m in pkgutil.walk_packages(taichi_bone.__path__)}
+                 | {"taichi_bone.kernels", "taichi_bone.assets"}
                  | {"taichi_bone.kernels.cells", "taichi_bone.kernels.mechanics", "taichi_bone.kernels.stimulus"})
 
 
