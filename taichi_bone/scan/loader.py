@@ -22,6 +22,12 @@ GRID_SUFFIXES = (".npy", ".csv", ".nc")
 DEFAULT_SPACING_MM = 0.8
 
 
+
+def _first_line(exc: Exception) -> str:
+    """The first line of an exception message (library messages can span many lines of install hints)."""
+    text = str(exc).strip()
+    return text.splitlines()[0].rstrip(".") if text else type(exc).__name__
+
 def check_pixel_um(pixel_um, origin: str) -> float:
     """Validate a pixel size (µm); ``origin`` says where it came from, for the message."""
     try:
@@ -95,7 +101,7 @@ def load_image(path, pixel_um: float | None = None):
     try:
         arr = iio.imread(path)
     except Exception as e:  # noqa: BLE001 - any reader error is a user-file problem
-        raise BadInput(f"cannot read {str(path)!r} as an image ({type(e).__name__}: {e}); give a PNG, TIFF or BMP "
+        raise BadInput(f"cannot read {str(path)!r} as an image ({type(e).__name__}: {_first_line(e)}); give a PNG, TIFF or BMP "
                        "file") from None
     img = to_grey(arr)
     try:
@@ -168,7 +174,7 @@ def load_fbm_grid(path, spacing_mm: float | None = None) -> Section:
         except BadInput:
             raise
         except Exception as e:  # noqa: BLE001
-            raise BadInput(f"cannot read the fbm grid {str(path)!r} ({type(e).__name__}: {e})") from None
+            raise BadInput(f"cannot read the fbm grid {str(path)!r} ({type(e).__name__}: {_first_line(e)})") from None
         meta.update({k: v for k, v in side.items() if k not in ("spacing_mm", "origin_mm")})
     sp = _resolve_spacing(spacing_mm, file_sp, str(path))
     fbm = np.asarray(fbm, dtype=np.float64)
@@ -190,7 +196,7 @@ def _read_netcdf(path: Path):
     try:
         ds = netCDF4.Dataset(path, "r")
     except OSError as e:
-        raise BadInput(f"cannot read {str(path)!r} as NetCDF ({e})") from None
+        raise BadInput(f"cannot read {str(path)!r} as NetCDF ({_first_line(e)})") from None
     with ds:
         if "fbm" in ds.variables:
             var = ds.variables["fbm"]
