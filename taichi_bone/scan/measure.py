@@ -89,20 +89,10 @@ def pores(scan, bone: np.ndarray | None = None, min_deq_um: float = 20.0, max_de
     h = scan.pixel_mm
     cx = scan.cortex
     lab, n = ndimage.label(cx & ~bone)
-    idx = lab.ravel()
-    area = np.bincount(idx, minlength=n + 1)[1:] * h * h
-    rr, cc = np.indices(lab.shape)
-    def w(a):
-        return np.bincount(idx, a.ravel().astype(np.float64), minlength=n + 1)[1:]
-    cnt = area / (h * h)
-    mr, mc = w(rr) / cnt, w(cc) / cnt
-    vrr = w(rr * rr) / cnt - mr ** 2 + 1 / 12
-    vcc = w(cc * cc) / cnt - mc ** 2 + 1 / 12
-    vrc = w(rr * cc) / cnt - mr * mc
-    tr, det = vrr + vcc, vrr * vcc - vrc ** 2
-    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
-    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-12)
-    s_mean = w(np.where(cx, scan.s, 0)) / cnt
+    cnt, l1, l2 = _component_shapes(lab, n)
+    l2 = np.maximum(l2, 1e-12)
+    area = cnt * h * h
+    s_mean = np.bincount(lab.ravel(), np.where(cx, scan.s, 0).ravel().astype(np.float64), minlength=n + 1)[1:] / cnt
     deq_um = 2e3 * np.sqrt(area / np.pi)
     canal = (deq_um >= min_deq_um) & (deq_um < max_deq_um)
     cx_area = cx.sum() * h * h
