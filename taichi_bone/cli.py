@@ -163,9 +163,9 @@ def cmd_study(args):
     from . import studies
     cfg, section = _setup(args)
     out = Path(args.out)
-    from .run import _progress_bar
+    from .run import progress_bar
     years = args.years or 40.0
-    bar, update = _progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
+    bar, update = progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
     if args.which == "dt-mech":
         r = studies.dt_mech_study(section, cfg.params, years=years, fbm_cap=_cap(cfg), progress=update)
         if bar is not None:
@@ -189,17 +189,14 @@ def cmd_study(args):
 
 
 def cmd_tables(args):
-    import numpy as np
-
-    from . import cells, micromechanics
+    from . import cells, figures, plots
     from .params import preset
     p = preset(args.preset)
     if args.points < 101:
         from .errors import BadInput
         raise BadInput(f"--points must be at least 101 (got {args.points}) for a uniform fbm grid from 0 to 1")
-    f = np.linspace(0.0, 1.0, args.points)
-    # at fbm = 0 and 1 the turnover dome vanishes and so do all cells (the closed form gives exact zeros)
-    table = {"fbm": f, **micromechanics.tabulate(f, p.micro), **cells.steady_state_table(f, p)}
+    table = figures.fbm_table(p, args.points)
+    f = table["fbm"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = ["fbm", "C1111_GPa", "C1122_GPa", "C1133_GPa", "W_micro_GPa", "chi_per_day", "OCu_pM", "OBu_pM",
@@ -208,7 +205,6 @@ def cmd_tables(args):
         fh.write(",".join(cols) + "\n")
         for i in range(f.size):
             fh.write(",".join(f"{table[c][i]:.10g}" for c in cols) + "\n")
-    from . import plots
     png = plots.fig4(table, out / "tables.png", caption=f"steady state and micromechanics, preset {p.preset}")
     fac = cells.recalibration_factors(p.cells, p.bone, p.hormones.PTH_normal_pM)
     _say(args, f"wrote {out / 'tables.csv'} ({f.size} rows) and {png}")

@@ -23,6 +23,13 @@ from .section import Section
 KINDS = ("none", "micro", "tissue")
 
 
+def fbm_table(params: ModelParams, points: int = 101) -> dict:
+    """Micromechanics and the calibrated steady state on a uniform fbm grid from 0 to 1 (columns of
+    ``taichi-bone tables`` and of Fig. 4); at fbm = 0 and 1 the dome vanishes and so do all cells."""
+    f = np.linspace(0.0, 1.0, points)
+    return {"fbm": f, **micromechanics.tabulate(f, params.micro), **cells.steady_state_table(f, params)}
+
+
 def _caption(scenario: str, params: ModelParams, extra: str = "") -> str:
     s = params.stimulus
     return (f"{scenario}; preset '{params.preset}' (s_f = {params.bone.s_f:g}; {PRESET_NOTES.get(params.preset, '')}); "
@@ -53,8 +60,7 @@ def make_all(out: Path, params: ModelParams, section: Section, years: float = 40
     cap_note = f"initial fbm capped at {fbm_cap:g}" if fbm_cap else ""
 
     # Fig. 4: turnover dome, OCu and OBu (and C1111) over fbm
-    f = np.linspace(0.0, 1.0, 101)
-    table = {"fbm": f, **micromechanics.tabulate(f, params.micro), **cells.steady_state_table(f, params)}
+    table = fbm_table(params)
     entries.append((plots.fig4(table, out / "fig4_turnover.png",
                                caption=f"Fig. 4: turnover chi_BV(fbm), OCu and OBu at steady state; preset "
                                        f"'{params.preset}', {params.bone.dome} dome"),

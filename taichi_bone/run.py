@@ -28,7 +28,8 @@ from .section import Section
 from .simulation import Simulation
 
 
-def _progress_bar(total_days: float, enabled: bool, desc: str):
+def progress_bar(total_days: float, enabled: bool, desc: str):
+    """A tqdm bar in years and its ``update(t_day, duration)`` callback; ``(None, no-op)`` when disabled."""
     if not enabled:
         return None, lambda *a: None
     from tqdm import tqdm
@@ -108,7 +109,7 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
         if dumper is not None:
             dumper(snap)
 
-    bar, update = _progress_bar(scenario.duration_days - start_day, progress, scenario.name)
+    bar, update = progress_bar(scenario.duration_days - start_day, progress, scenario.name)
     t0 = time.perf_counter()
     try:
         rec = sim.run(on_snapshot=on_snapshot, progress=update, start_day=start_day)

@@ -128,6 +128,7 @@ class Simulation:
             self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
         self.mu = np.zeros((self.K, self.n))          # the stimulus the cells feel (frozen per interval)
         self.mu_kinds = {"micro": np.zeros((self.K, self.n)), "tissue": np.zeros((self.K, self.n))}  # both, reported
+        self._rows0 = [cells.pack_parameters(p) for p in self.members]   # for turnover: kres, kform
         self.scheme = num.scheme
         self.dt_day = num.dt_day
         self.n_substeps_done = 0
@@ -183,8 +184,7 @@ class Simulation:
         f["mu"] = self.mu.copy()
         f["mu_micro"] = self.mu_kinds["micro"].copy()
         f["mu_tissue"] = self.mu_kinds["tissue"].copy()
-        f["chi_per_day"] = np.stack([cells.turnover_rate(self.state[k], cells.pack_parameters(p))
-                                     for k, p in enumerate(self.members)])
+        f["chi_per_day"] = np.stack([cells.turnover_rate(self.state[k], self._rows0[k]) for k in range(self.K)])
         f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
         f["psi_tissue_GPa"] = np.stack([b.psi_tissue_GPa for b in self._last_beam])
         f["eps_xx"] = np.stack([b.eps_xx for b in self._last_beam])

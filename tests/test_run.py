@@ -32,7 +32,7 @@ def test_interrupted_run_keeps_finished_intervals_and_resumes_identically(coarse
     p = preset("paper")
     scen = scenarios.osteoporosis(6.0)
     ref = run_mod.run_case(coarse, p, scen, tmp_path / "ref", progress=False, dumps=False)
-    monkeypatch.setattr(run_mod, "_progress_bar", _interrupting_bar(3 * 365.0))
+    monkeypatch.setattr(run_mod, "progress_bar", _interrupting_bar(3 * 365.0))
     with pytest.raises(_Interrupt):
         run_mod.run_case(coarse, p, scen, tmp_path / "cut", progress=True, dumps=False)
     monkeypatch.undo()
