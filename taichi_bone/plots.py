@@ -83,6 +83,17 @@ def _column(table: Mapping, *names):
 
 
 # ---------------------------------------------------------------------------------------------- Fig. 4
+def _fbm_panel(ax, ylabel: str, tag: str, sci: bool = False) -> None:
+    """Axes of a Fig. 4 panel: fbm from 0 to 1 on x, ``ylabel`` on y, the panel tag and a legend."""
+    ax.set_xlabel("bone volume fraction f_bm (-)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(tag, loc="left")
+    ax.set_xlim(0, 1)
+    if sci:
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
+    ax.legend(fontsize=8)
+
+
 def fig4(table: Mapping, path, caption: str = "", points: Mapping[str, Sequence] | None = None) -> Path:
     """Turnover χ_BV(fbm) (a), OCu(fbm) and OBu(fbm) (b), and C_1111(fbm) (c) when the table has it.
 
@@ -107,31 +118,17 @@ def fig4(table: Mapping, path, caption: str = "", points: Mapping[str, Sequence]
         ax.plot(f, chi, color="k", lw=1.5, label="χ_BV(f_bm)")
     if points:
         ax.plot(points["fbm"], points["chi_per_day"], "o", color="0.55", ms=6, label="data")
-    ax.set_xlabel("bone volume fraction f_bm (-)")
-    ax.set_ylabel("turnover rate χ_BV (1/day)")
-    ax.set_title("(a)", loc="left")
-    ax.set_xlim(0, 1)
-    ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
-    ax.legend(fontsize=8)
+    _fbm_panel(ax, "turnover rate χ_BV (1/day)", "(a)", sci=True)
     ax = axs[1]
     for col, lab, c in ((ocu, "OCu", "C3"), (obu, "OBu", "C0")):
         if col is not None:
             ax.plot(f, col, color=c, lw=1.5, label=lab)
-    ax.set_xlabel("bone volume fraction f_bm (-)")
-    ax.set_ylabel("uncommitted cell density (pM)")
-    ax.set_title("(b)", loc="left")
-    ax.set_xlim(0, 1)
-    ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
-    ax.legend(fontsize=8)
+    _fbm_panel(ax, "uncommitted cell density (pM)", "(b)", sci=True)
     if stiff:
         ax = axs[2]
         for n, col in stiff:
             ax.plot(f, col, lw=1.5, label=n.replace("_GPa", ""))
-        ax.set_xlabel("bone volume fraction f_bm (-)")
-        ax.set_ylabel("tissue stiffness (GPa)")
-        ax.set_title("(c)", loc="left")
-        ax.set_xlim(0, 1)
-        ax.legend(fontsize=8)
+        _fbm_panel(ax, "tissue stiffness (GPa)", "(c)")
     return save_figure(fig, path, caption)
 
 
