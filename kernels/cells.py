@@ -9,10 +9,15 @@ state and the per-RVE constants in registers. Each RVE reads its packed paramete
 
 Schemes (``scheme``, a compile-time constant; codes in :data:`SCHEME_CODES`):
 
-* 0 ``mprk22`` (default): second-order Patankar-type two-stage scheme of MODEL_SPEC §11, production explicit,
+* 0 ``mprk22``: second-order Patankar-type two-stage scheme of MODEL_SPEC §11, production explicit,
   destruction weighted by ``y_new/y_stage`` (positive, unconditionally stable for the loss terms);
 * 1 ``rk4``: classical explicit RK4 (cross-check);
 * 2 ``si_euler``: first-order semi-implicit (linearly implicit) Euler, for comparison only.
+
+The adaptive scheme ``ros4`` (the default of ``NumericsParams``) has its own kernel, :func:`advance_adaptive`: the L-stable fourth-order
+Rosenbrock method with an embedded third-order error estimate (Hairer & Wanner 1996, §IV.7; coefficients
+``ROS_*``), with the analytic Jacobian :func:`jacobian` (the fbm column of the closed-form sources by a
+one-sided difference) and per-RVE step-size control, so an RVE takes large steps where its state changes slowly.
 
 After every substep fbm is clipped to [0, 1] and the cells to ≥ 0; OCu/OBu are evaluated in-kernel from
 the closed form (MODEL_SPEC §5.3) at the clipped fbm. A substep that produces a non-finite state, or (RK4) a
@@ -25,7 +30,9 @@ from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
 
 from taichi_bone import cells as C
 
-SCHEME_CODES = {"mprk22": 0, "rk4": 1, "si_euler": 2}
+SCHEME_CODES = {"mprk22": 0, "rk4": 1, "si_euler": 2, "ros4": 3}
+#: schemes with per-RVE step-size control (kernel :func:`advance_adaptive`)
+ADAPTIVE_SCHEMES = ("ros4",)
 FLAG_NONFINITE = 1
 FLAG_NEGATIVE = 2
 FLAG_STIFF = 4
@@ -36,6 +43,30 @@ RK4_NEG_REL = 1e-6
 RK4_NEG_ABS = 1e-20
 
 vec5 = ti.types.vector(5, ti.f64)
+mat5 = ti.types.matrix(5, 5, ti.f64)
+
+#: ROS4, the L-stable Rosenbrock method of order 4 with an L-stable embedded method of order 3 (Hairer &
+#: Wanner 1996, Solving ODEs II, §IV.7, the L-stable parameter set of their code ROS4), in the form without Jacobian-vector products:
+#: (I/(hγ) − J) K_i = f(y + Σ_j a_ij K_j) + Σ_j (c_ij/h) K_j,  y⁺ = y + Σ m_i K_i,  err = Σ e_i K_i.
+#: Stage 4 reuses stage 3's f (a_4j = a_3j).
+ROS_GAMMA = 0.57282
+ROS_A21, ROS_A31, ROS_A32 = 2.0, 1.867943637803922, 0.2344449711399156
+ROS_C21, ROS_C31, ROS_C32 = -7.137615036412310, 2.580708087951457, 0.6515950076447975
+ROS_C41, ROS_C42, ROS_C43 = -2.137148994382534, -0.3214669691237626, -0.6949742501781779
+ROS_M = (2.255570073418735, 0.2870493262186792, 0.4353179431840180, 1.093502252409163)
+ROS_E = (-0.2815431932141155, -0.07276199124938920, -0.1082196201495311, -1.093502252409163)
+#: step-size controller: h_new = h·clip(SAFETY·err^(-1/4), FAC_MIN, FAC_MAX) (Hairer & Wanner §IV.8)
+ROS_SAFETY = 0.9
+ROS_FAC_MIN = 0.2
+ROS_FAC_MAX = 6.0
+#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm in the Jacobian
+JAC_FBM_REL_STEP = 1e-7
+#: |P − D| at or below this multiple of max(P, D) (16 units of round-off) counts as an exact balance in the
+#: adaptive scheme (see ``net_rate``): a relative rate below 4e-15 per day changes a state by < 6e-11 in 40 years
+ROUNDOFF_CANCEL = 16 * 2.0 ** -52
+#: absolute tolerance per component: rtol·atol_rel·max(|y at the start of the launch|, ROS_SCALE_FLOOR) with
+#: floors 1e-9 pM for the cells and 1e-3 for fbm (an RVE that starts a launch at fbm = 0 may form bone again)
+ROS_SCALE_FLOOR = (1e-9, 1e-9, 1e-9, 1e-9, 1e-3)
 
 #: per-RVE constants, computed once per launch from the packed row and μ (kept in registers)
 Consts = ti.types.struct(
@@ -102,6 +133,16 @@ def load_consts(params: ti.template(), m, mu):
 
 
 @ti.func
+def load_rve(state: ti.template(), mu: ti.template(), member: ti.template(), params: ti.template(), i):
+    """The constants (:func:`load_consts`) and the state vector of RVE ``i``."""
+    c = load_consts(params, member[i], mu[i])
+    y = vec5(0.0)
+    for j in ti.static(range(5)):
+        y[j] = state[i, j]
+    return c, y
+
+
+@ti.func
 def chi_dome(f, c):
     """χ_BV(f) [1/day] for f in [0, 1] (MODEL_SPEC §5.2 beta dome, §5.4 power dome); 0 at f = 0 and 1."""
     chi = 0.0
@@ -151,8 +192,9 @@ def sources(f, c):
 
 
 @ti.func
-def prod_dest(y, c):
-    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (MODEL_SPEC §2-§4, §11)."""
+def prod_dest_sources(y, c):
+    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (MODEL_SPEC §2-§4, §11), and the
+    sources Q_OC, Q_OB at the clipped fbm."""
     OCp = y[0]
     OCa = y[1]
     OBp = y[2]
@@ -174,6 +216,13 @@ def prod_dest(y, c):
              d_obp,
              c.AOBa * OBa,
              c.sfkres * OCa)
+    return P, D, q_oc, q_ob
+
+
+@ti.func
+def prod_dest(y, c):
+    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (MODEL_SPEC §2-§4, §11)."""
+    P, D, _, _ = prod_dest_sources(y, c)
     return P, D
 
 
@@ -264,10 +313,7 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
     # for part of a launch with ~700-900 RVEs (measured 93 -> 65 ns per RVE-substep on 707 RVEs; 45 at 1e4+).
     ti.loop_config(block_dim=16)
     for i in range(state.shape[0]):
-        c = load_consts(params, member[i], mu[i])
-        y = vec5(0.0)
-        for j in ti.static(range(5)):
-            y[j] = state[i, j]
+        c, y = load_rve(state, mu, member, params, i)
         flag = 0
         for k in range(nsteps):
             ynew, reason = substep(y, c, dt, scheme)
@@ -287,10 +333,7 @@ def prod_dest_kernel(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
                      Q_out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
     """Test kernel: production P, destruction D (n, 5) and sources [Q_OC, Q_OB, χ] (n, 3) at given states."""
     for i in range(state.shape[0]):
-        c = load_consts(params, member[i], mu[i])
-        y = vec5(0.0)
-        for j in ti.static(range(5)):
-            y[j] = state[i, j]
+        c, y = load_rve(state, mu, member, params, i)
         P, D = prod_dest(y, c)
         f = ti.min(ti.max(y[4], 0.0), 1.0)
         q_oc, q_ob = sources(f, c)
@@ -300,3 +343,287 @@ def prod_dest_kernel(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
         Q_out[i, 0] = q_oc
         Q_out[i, 1] = q_ob
         Q_out[i, 2] = chi_dome(f, c)
+
+
+# --------------------------------------------------------------------------------------------------
+# Adaptive Rosenbrock scheme (ros4)
+# --------------------------------------------------------------------------------------------------
+@ti.func
+def jacobian(y, c, q_oc, q_ob):
+    """∂(P − D)/∂y (5×5) of :func:`prod_dest` at state y (MODEL_SPEC §2-§4): analytic in the four cell
+    columns; the fbm column (through the closed-form sources Q_OC, Q_OB of §5.3) by a one-sided difference.
+    ``q_oc, q_ob``: the sources at the clipped fbm of y (from :func:`prod_dest_sources`). Row and column of
+    fbm are 0 where fbm is pinned to a bound (:func:`fbm_pinned`)."""
+    OCp = y[0]
+    OCa = y[1]
+    OBp = y[2]
+    OBa = y[3]
+    T = c.cT0 + c.cT1 * OCa
+    x = c.g * OBa
+    iw = 1.0 / (x * c.iOPGsat + c.DOPG)
+    OPG = (c.POPG + x) * iw
+    dOPG = c.g * (c.DOPG - c.POPG * c.iOPGsat) * iw * iw                 # dOPG/dOBa
+    iDen = 1.0 / (1.0 + c.cR * OCp + c.kOPG * OPG)
+    L = (c.cL1 * OBp + c.cL0) * iDen
+    L_ocp = -L * c.cR * iDen                                            # ∂RANKL/∂OCp
+    L_obp = c.cL1 * iDen                                                # ∂RANKL/∂OBp
+    L_oba = -L * c.kOPG * dOPG * iDen                                   # ∂RANKL/∂OBa
+    f = ti.min(ti.max(y[4], 0.0), 1.0)
+    hf = JAC_FBM_REL_STEP * ti.max(f, 1e-6)
+    fp = f + hf
+    if fp > 1.0:
+        fp = f - hf
+    q_oc2, q_ob2 = sources(fp, c)
+    ihf = 1.0 / (fp - f)
+    i_u = 1.0 / (L + c.kOCu)
+    i_p = 1.0 / (L + c.kOCp)
+    i_a = 1.0 / (T + c.kOCa)
+    i_b = 1.0 / (T + c.kOBu)
+    i_r = 1.0 / (c.kOBp + T)
+    a = L * i_u                                                         # π_act(RANKL/k_OCu)
+    b = L * i_p                                                         # π_act(RANKL/k_OCp)
+    r = c.kOBp * i_r                                                    # π_rep(TGFβ/k_OBp)
+    dF0 = q_oc * c.kOCu * i_u * i_u - c.DOCp * c.kOCp * i_p * i_p * OCp   # ∂F_OCp/∂RANKL
+    dF1 = c.DOCp * c.kOCp * i_p * i_p * OCp                             # ∂F_OCa/∂RANKL
+    dr = -c.kOBp * i_r * i_r                                            # ∂π_rep/∂TGFβ
+    J = mat5(0.0)
+    J[0, 0] = dF0 * L_ocp - c.DOCp * b
+    J[0, 2] = dF0 * L_obp
+    J[0, 3] = dF0 * L_oba
+    J[0, 4] = (q_oc2 - q_oc) * ihf * a
+    J[1, 0] = dF1 * L_ocp + c.DOCp * b
+    J[1, 1] = -c.AOCa * (T * i_a + c.kOCa * i_a * i_a * c.cT1 * OCa)
+    J[1, 2] = dF1 * L_obp
+    J[1, 3] = dF1 * L_oba
+    J[2, 1] = (q_ob * c.kOBu * i_b * i_b - c.DOBp * dr * OBp) * c.cT1
+    J[2, 2] = c.POBp - c.DOBp * r
+    J[2, 4] = (q_ob2 - q_ob) * ihf * T * i_b
+    J[3, 1] = c.DOBp * dr * OBp * c.cT1
+    J[3, 2] = c.DOBp * r
+    J[3, 3] = -c.AOBa
+    J[4, 1] = -c.sfkres
+    J[4, 3] = c.sfkform
+    if fbm_pinned(y, c):                     # fbm held on its bound: no fbm row or column (see rhs)
+        for j in ti.static(range(5)):
+            J[4, j] = 0.0
+            J[j, 4] = 0.0
+    return J
+
+
+@ti.func
+def lu5(G):
+    """LU factorisation of a 5×5 matrix with partial pivoting (rows swapped in full, LAPACK style).
+    Returns (LU with unit-lower multipliers below the diagonal, pivot rows, reciprocal diagonal)."""
+    A = G
+    piv = ti.Vector([0, 0, 0, 0, 0], ti.i32)
+    idiag = vec5(0.0)
+    for k in ti.static(range(5)):
+        p = k
+        best = ti.abs(A[k, k])
+        for r in ti.static(range(k + 1, 5)):
+            if ti.abs(A[r, k]) > best:
+                best = ti.abs(A[r, k])
+                p = r
+        piv[k] = p
+        for r in ti.static(range(k + 1, 5)):
+            if p == r:
+                for j in ti.static(range(5)):
+                    tmp = A[k, j]
+                    A[k, j] = A[r, j]
+                    A[r, j] = tmp
+        idiag[k] = 1.0 / A[k, k]
+        for r in ti.static(range(k + 1, 5)):
+            m = A[r, k] * idiag[k]
+            A[r, k] = m
+            for j in ti.static(range(k + 1, 5)):
+                A[r, j] -= m * A[k, j]
+    return A, piv, idiag
+
+
+@ti.func
+def lu5_solve(A, piv, idiag, b):
+    """Solve (the factorised matrix of :func:`lu5`)·x = b."""
+    x = b
+    for k in ti.static(range(5)):          # all row swaps first (the multipliers were swapped with the rows)
+        for r in ti.static(range(k + 1, 5)):
+            if piv[k] == r:
+                tmp = x[k]
+                x[k] = x[r]
+                x[r] = tmp
+    for k in ti.static(range(5)):
+        for r in ti.static(range(k + 1, 5)):
+            x[r] -= A[r, k] * x[k]
+    for k in ti.static(range(4, -1, -1)):
+        for j in ti.static(range(k + 1, 5)):
+            x[k] -= A[k, j] * x[j]
+        x[k] *= idiag[k]
+    return x
+
+
+@ti.func
+def fbm_pinned(y, c):
+    """True when fbm sits on a bound and its rate points outwards (fbm ≤ 0 with resorption winning, or
+    fbm ≥ 1 with formation winning): the clipped dynamics then keep fbm on the bound."""
+    rate = c.sfkform * y[3] - c.sfkres * y[1]
+    return (y[4] <= 0.0 and rate < 0.0) or (y[4] >= 1.0 and rate > 0.0)
+
+
+@ti.func
+def net_rate(P, D, y, c):
+    """P − D of the clipped dynamics: 0 for a pinned fbm (:func:`fbm_pinned`), and 0 in a component whose
+    production and destruction cancel to round-off (|P − D| ≤ ROUNDOFF_CANCEL·max(P, D)), so that an exact
+    steady state stays exact (as in the Patankar schemes) instead of seeding the paper preset's unstable bands
+    with round-off."""
+    F = P - D
+    for j in ti.static(range(5)):
+        if ti.abs(F[j]) <= ROUNDOFF_CANCEL * ti.max(P[j], D[j]):
+            F[j] = 0.0
+    if fbm_pinned(y, c):
+        F[4] = 0.0
+    return F
+
+
+@ti.func
+def rhs(y, c):
+    """d y/dt (MODEL_SPEC §2-§4) as the adaptive scheme sees it (:func:`net_rate`)."""
+    P, D = prod_dest(y, c)
+    return net_rate(P, D, y, c)
+
+
+@ti.func
+def rhs_and_jacobian(y, c):
+    """:func:`rhs` and :func:`jacobian` at y, sharing the sources."""
+    P, D, q_oc, q_ob = prod_dest_sources(y, c)
+    return net_rate(P, D, y, c), jacobian(y, c, q_oc, q_ob)
+
+
+@ti.func
+def ros4_step(y, fy, J, c, h):
+    """One ROS4 step of size h from y (f(y) = fy, Jacobian J): (y⁺, error estimate)."""
+    ig = 1.0 / (h * ROS_GAMMA)
+    ih = 1.0 / h
+    G = -J
+    for j in ti.static(range(5)):
+        G[j, j] += ig
+    A, piv, idiag = lu5(G)
+    k1 = lu5_solve(A, piv, idiag, fy)
+    f2 = rhs(y + ROS_A21 * k1, c)
+    k2 = lu5_solve(A, piv, idiag, f2 + (ROS_C21 * ih) * k1)
+    f3 = rhs(y + ROS_A31 * k1 + ROS_A32 * k2, c)
+    k3 = lu5_solve(A, piv, idiag, f3 + ih * (ROS_C31 * k1 + ROS_C32 * k2))
+    k4 = lu5_solve(A, piv, idiag, f3 + ih * (ROS_C41 * k1 + ROS_C42 * k2 + ROS_C43 * k3))
+    ynew = y + ROS_M[0] * k1 + ROS_M[1] * k2 + ROS_M[2] * k3 + ROS_M[3] * k4
+    err = ROS_E[0] * k1 + ROS_E[1] * k2 + ROS_E[2] * k3 + ROS_E[3] * k4
+    return ynew, err
+
+
+@ti.kernel
+def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                     member: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     params: ti.types.ndarray(dtype=ti.f64, ndim=2), span: ti.f64, h0: ti.f64, rtol: ti.f64,
+                     atol_rel: ti.f64, max_steps: ti.i32, flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     steps: ti.types.ndarray(dtype=ti.i32, ndim=2)):
+    """Advance every RVE by ``span`` days with the adaptive ROS4 scheme, in place.
+
+    Each RVE starts with step ``min(h0, span)`` and controls its own step size: a step is accepted when the
+    RMS over the five components of ``e_j / (atol_j + rtol·max(|y_j|, |y⁺_j|))`` is ≤ 1, where ``e`` is the
+    difference of the clipped 4th- and 3rd-order states (so a bound that both cross costs no step size) and
+    ``atol_j = rtol·atol_rel·max(|y_j(launch start)|, ROS_SCALE_FLOOR[j])``; a step whose state is non-finite or has a
+    cell density below ``−(atol_j + rtol·|y_j|)`` is rejected. After each accepted step fbm is clipped to
+    [0, 1] and the cells to ≥ 0 (as the fixed-substep schemes). A launch is a pure function of the state.
+
+    Args:
+        state: (n, 5) [OCp, OCa, OBp, OBa, fbm]; updated in place.
+        mu, member, params: as :func:`advance`.
+        span: interval [day]; h0: first trial step [day]; rtol, atol_rel: tolerances (see above).
+        max_steps: step budget (accepted + rejected) per RVE.
+        flags: (n,) int32 output: 0, or ``8·accepted + reason`` (FLAG_STIFF: the step budget ran out or the
+            step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite).
+        steps: (n, 2) int32 output: accepted and rejected steps of each RVE.
+    """
+    ti.loop_config(block_dim=16)
+    for i in range(state.shape[0]):
+        c, y = load_rve(state, mu, member, params, i)
+        atol = vec5(0.0)
+        for j in ti.static(range(5)):
+            atol[j] = rtol * atol_rel * ti.max(ti.abs(y[j]), ROS_SCALE_FLOOR[j])
+        fy, J = rhs_and_jacobian(y, c)
+        t = ti.cast(0.0, ti.f64)
+        h = ti.min(h0, span)
+        nacc = 0
+        nrej = 0
+        flag = 0
+        while span - t > 1e-12 * span:
+            last = h >= (span - t) * (1.0 - 1e-9)
+            hh = h
+            if last:
+                hh = span - t
+            ynew, err = ros4_step(y, fy, J, c, hh)
+            # error of the clipped solution: where both the 4th- and the 3rd-order state cross a bound (fbm
+            # below 0 or above 1 in the instability bands) the clipped states agree and the step is exact
+            yc = clip_state(ynew)
+            dc = yc - clip_state(ynew - err)
+            en = ti.cast(0.0, ti.f64)
+            bad = not finite(ynew)
+            for j in ti.static(range(5)):
+                sc = atol[j] + rtol * ti.max(ti.abs(y[j]), ti.abs(yc[j]))
+                en += (dc[j] / sc) ** 2
+                if ti.static(j < 4):
+                    if ynew[j] < -sc:
+                        bad = True
+            en = ti.sqrt(en / 5.0)
+            if ti.math.isnan(en) or ti.math.isinf(en):
+                bad = True
+            fac = ti.cast(ROS_FAC_MAX, ti.f64)
+            if en > 0.0 and not bad:
+                fac = ti.min(ROS_FAC_MAX, ti.max(ROS_FAC_MIN, ROS_SAFETY / ti.sqrt(ti.sqrt(en))))
+            if not bad and en <= 1.0:
+                y = yc
+                t = span if last else t + hh
+                nacc += 1
+                fy, J = rhs_and_jacobian(y, c)
+                h = ti.max(h, hh * fac) if last else hh * fac
+            else:
+                nrej += 1
+                h = hh * (ROS_FAC_MIN if bad else ti.min(fac, 1.0))
+                if nacc + nrej >= max_steps or h < 1e-12 * span:
+                    flag = 8 * nacc + (FLAG_NONFINITE if bad else FLAG_STIFF)
+                    break
+            if nacc + nrej >= max_steps and span - t > 1e-12 * span:
+                flag = 8 * nacc + FLAG_STIFF
+                break
+        for j in ti.static(range(5)):
+            state[i, j] = y[j]
+        flags[i] = flag
+        steps[i, 0] = nacc
+        steps[i, 1] = nrej
+
+
+@ti.kernel
+def jacobian_kernel(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                    member: ti.types.ndarray(dtype=ti.i32, ndim=1), params: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                    J_out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+    """Test kernel: the Jacobian (n, 5, 5) of :func:`jacobian` at given states."""
+    for i in range(state.shape[0]):
+        c, y = load_rve(state, mu, member, params, i)
+        q_oc, q_ob = sources(ti.min(ti.max(y[4], 0.0), 1.0), c)
+        J = jacobian(y, c, q_oc, q_ob)
+        for r, s in ti.static(ti.ndrange(5, 5)):
+            J_out[i, r, s] = J[r, s]
+
+
+@ti.kernel
+def lu5_kernel(G: ti.types.ndarray(dtype=ti.f64, ndim=3), b: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               x_out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+    """Test kernel: solve G[i]·x = b[i] with :func:`lu5` and :func:`lu5_solve`."""
+    for i in range(G.shape[0]):
+        M = mat5(0.0)
+        v = vec5(0.0)
+        for r, s in ti.static(ti.ndrange(5, 5)):
+            M[r, s] = G[i, r, s]
+        for r in ti.static(range(5)):
+            v[r] = b[i, r]
+        A, piv, idiag = lu5(M)
+        x = lu5_solve(A, piv, idiag, v)
+        for r in ti.static(range(5)):
+            x_out[i, r] = x[r]

@@ -429,3 +429,90 @@ def steady_state_table(fbm_array, params: ModelParams) -> dict:
     return {"fbm": f, "chi_per_day": s["chi"], "OCu_pM": s["OCu"], "OBu_pM": s["OBu"], "OCp_pM": s["OCp"],
             "OCa_pM": s["OCa"], "OBp_pM": s["OBp"], "OBa_pM": s["OBa"], "TGFb_pM": s["TGFb"],
             "RANKL_pM": s["RANKL"], "OPG_pM": s["OPG"]}
+
+
+#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm (same as the kernel)
+JAC_FBM_REL_STEP = 1e-7
+
+
+def jacobian(state, mu, prm) -> np.ndarray:
+    """``∂(P − D)/∂y`` ``(..., 5, 5)`` of :func:`production_destruction` (MODEL_SPEC §2-§4).
+
+    Analytic in the four cell columns (chain rule through RANKL(OCp, OBp, OBa), OPG(OBa) and TGFβ(OCa));
+    the fbm column, which enters only through the closed-form sources Q_OC(fbm), Q_OB(fbm) of §5.3, by a
+    one-sided difference of relative step :data:`JAC_FBM_REL_STEP` (backward at fbm = 1). Row and column of
+    fbm are 0 where fbm is pinned to a bound (:func:`fbm_pinned`). The Taichi twin is
+    ``taichi_bone.kernels.cells.jacobian``; both are used by the adaptive Rosenbrock scheme ``ros4``, the
+    Jacobian of :func:`rhs_clipped`.
+    """
+    y = np.asarray(state, dtype=np.float64)
+    p = np.asarray(prm, dtype=np.float64)
+    OCp, OCa, OBp, OBa, f = (y[..., i] for i in range(N_STATE))
+    s = signalling(y, mu, p)
+    T, L = s["TGFb"], s["RANKL"]
+    g = p[..., I_BETA_OPG] / p[..., I_GAMMA] * pi_rep(p[..., I_PTH] / p[..., I_K_REP_PTH])  # OPG production per OBa
+    cR = p[..., I_K_RANK_RANKL] * p[..., I_N_RANK]
+    den = 1.0 + cR * OCp + p[..., I_K_OPG_RANKL] * s["OPG"]
+    dOPG = g * (p[..., I_D_OPG] - p[..., I_P_OPG] / p[..., I_OPG_SAT]) / (
+        g * OBa / p[..., I_OPG_SAT] + p[..., I_D_OPG]) ** 2                                  # dOPG/dOBa
+    dL = {OCP: -L * cR / den,                                                                 # ∂RANKL/∂y
+          OBP: p[..., I_BETA_RANKL] / (_rankl_bracket(p[..., I_PTH], p) * den),
+          OBA: -L * p[..., I_K_OPG_RANKL] * dOPG / den}
+    fc = np.clip(f, 0.0, 1.0)
+    hf = JAC_FBM_REL_STEP * np.maximum(fc, 1e-6)
+    fp = np.where(fc + hf > 1.0, fc - hf, fc + hf)
+    q_oc, q_ob = progenitor_sources(fc, p)
+    q_oc2, q_ob2 = progenitor_sources(fp, p)
+    kOCu, kOCp, kOCa = p[..., I_K_OCU_RANKL], p[..., I_K_OCP_RANKL], p[..., I_K_OCA_TGFB]
+    kOBu, kOBp = p[..., I_K_OBU_TGFB], p[..., I_K_OBP_TGFB]
+    DOCp, AOCa, DOBp, AOBa = p[..., I_D_OCP], p[..., I_A_OCA], p[..., I_D_OBP], p[..., I_A_OBA]
+    cT1 = p[..., I_N_TGFB] * p[..., I_KRES] / (p[..., I_DELTA] * p[..., I_D_TGFB])           # dTGFβ/dOCa
+    b = L / (L + kOCp)
+    r = kOBp / (kOBp + T)
+    dr = -kOBp / (kOBp + T) ** 2
+    dF0 = q_oc * kOCu / (L + kOCu) ** 2 - DOCp * kOCp / (L + kOCp) ** 2 * OCp               # ∂F_OCp/∂RANKL
+    dF1 = DOCp * kOCp / (L + kOCp) ** 2 * OCp                                                # ∂F_OCa/∂RANKL
+    J = np.zeros(np.broadcast_shapes(y.shape, p.shape[:-1] + (N_STATE,)) + (N_STATE,))
+    for k, Lk in dL.items():
+        J[..., OCP, k] = dF0 * Lk
+        J[..., OCA, k] = dF1 * Lk
+    J[..., OCP, OCP] -= DOCp * b
+    J[..., OCA, OCP] += DOCp * b
+    J[..., OCP, FBM] = (q_oc2 - q_oc) / (fp - fc) * L / (L + kOCu)
+    J[..., OCA, OCA] = -AOCa * (T / (T + kOCa) + kOCa / (T + kOCa) ** 2 * cT1 * OCa)
+    J[..., OBP, OCA] = (q_ob * kOBu / (T + kOBu) ** 2 - DOBp * dr * OBp) * cT1
+    J[..., OBP, OBP] = P_OBp_mech(mu, p[..., I_P_OBP], p[..., I_LAMBDA]) - DOBp * r
+    J[..., OBP, FBM] = (q_ob2 - q_ob) / (fp - fc) * T / (T + kOBu)
+    J[..., OBA, OCA] = DOBp * dr * OBp * cT1
+    J[..., OBA, OBP] = DOBp * r
+    J[..., OBA, OBA] = -AOBa
+    J[..., FBM, OCA] = -p[..., I_SF] * p[..., I_KRES]
+    J[..., FBM, OBA] = p[..., I_SF] * p[..., I_KFORM]
+    pin = fbm_pinned(y, p)
+    J[pin, FBM, :] = 0.0
+    J[pin, :, FBM] = 0.0
+    return J
+
+
+def fbm_pinned(state, prm) -> np.ndarray:
+    """Where fbm sits on a bound with its rate pointing outwards (fbm ≤ 0 and kres·OCa > kform·OBa, or fbm ≥ 1
+    and formation winning): the clipped dynamics keep fbm there (used by the adaptive scheme ``ros4``)."""
+    y = np.asarray(state, dtype=np.float64)
+    p = np.asarray(prm, dtype=np.float64)
+    rate = p[..., I_SF] * (p[..., I_KFORM] * y[..., OBA] - p[..., I_KRES] * y[..., OCA])
+    return ((y[..., FBM] <= 0.0) & (rate < 0.0)) | ((y[..., FBM] >= 1.0) & (rate > 0.0))
+
+
+#: |P − D| ≤ ROUNDOFF_CANCEL·max(P, D) counts as an exact balance in :func:`rhs_clipped` (16 units of round-off)
+ROUNDOFF_CANCEL = 16 * 2.0 ** -52
+
+
+def rhs_clipped(state, mu, prm) -> np.ndarray:
+    """:func:`rhs` as the adaptive scheme ``ros4`` sees it: the fbm rate is 0 where fbm is pinned
+    (:func:`fbm_pinned`), and a component whose production and destruction cancel to round-off has rate 0,
+    so that an exact steady state stays exact (the kernel's ``net_rate``)."""
+    P, D = production_destruction(state, mu, prm)
+    F = P - D
+    F = np.where(np.abs(F) <= ROUNDOFF_CANCEL * np.maximum(P, D), 0.0, F)
+    F[..., FBM] = np.where(fbm_pinned(state, prm), 0.0, F[..., FBM])
+    return F

@@ -1,4 +1,4 @@
-"""Fixed-substep time integration of the cell ODEs with μ frozen per RVE (MODEL_SPEC §11).
+"""Time integration of the cell ODEs with μ frozen per RVE (MODEL_SPEC §11).
 
 :class:`CellIntegrator` drives the Taichi kernel :func:`taichi_bone.kernels.cells.advance` (one launch per
 call advances every RVE through all its substeps); :func:`advance_numpy` is a vectorised NumPy
@@ -6,15 +6,21 @@ implementation of the same schemes (the kernel's twin, also used by the benchmar
 
 Schemes (MODEL_SPEC §11):
 
-* ``mprk22`` (default): second-order Patankar-type two-stage scheme, per-variable production P ≥ 0 and
+* ``mprk22``: second-order Patankar-type two-stage scheme, per-variable production P ≥ 0 and
   destruction D ≥ 0, ``y¹ = (yⁿ + dt P(yⁿ)) / (1 + dt D(yⁿ)/yⁿ)``,
   ``yⁿ⁺¹ = (yⁿ + dt/2 (P(yⁿ) + P(y¹))) / (1 + dt/2 (D(yⁿ) + D(y¹))/y¹)`` (divisions guarded by
   ``NumericsParams.positivity_floor``); positive, keeps every steady state fixed;
 * ``rk4``: classical explicit RK4, the cross-check (stable for dt ≲ 0.36 day in the worst case);
-* ``si_euler``: first-order linearly implicit Euler (stage 1 of mprk22), for comparison only.
+* ``si_euler``: first-order linearly implicit Euler (stage 1 of mprk22), for comparison only;
+* ``ros4`` (default): adaptive L-stable fourth-order Rosenbrock method (Hairer & Wanner 1996, §IV.7) with an embedded
+  third-order error estimate, the analytic Jacobian (:func:`taichi_bone.cells.jacobian`) and per-RVE
+  step-size control to ``rtol`` (``dt`` is then only the first trial step of each call). Far fewer steps
+  at a given accuracy: about 10-50 steps per RVE-year at rtol 1e-6 against 1460 mprk22 substeps.
 
-After each substep fbm is clipped to [0, 1] and the cells to ≥ 0. The span of one call is cut into
-``nsteps = ceil(span/dt)`` equal substeps ``dt_eff = span/nsteps ≤ dt``.
+After each (accepted) step fbm is clipped to [0, 1] and the cells to ≥ 0. For the fixed-substep schemes the
+span of one call is cut into ``nsteps = ceil(span/dt)`` equal substeps ``dt_eff = span/nsteps ≤ dt``. Every call
+is a pure function of the state it is given (the adaptive scheme restarts its step size from ``dt``), so a
+run split into other intervals, or resumed, gives the same result for the same intervals.
 """
 from __future__ import annotations
 
@@ -24,12 +30,29 @@ import numpy as np
 
 from taichi_bone.kernels import cells as K
 from taichi_bone.kernels.cells import (
+    ADAPTIVE_SCHEMES,
     FLAG_NEGATIVE,
     FLAG_NONFINITE,
     FLAG_STIFF,
     RK4_NEG_ABS,
     RK4_NEG_REL,
     RK4_REAL_STABILITY,
+    ROS_A21,
+    ROS_A31,
+    ROS_A32,
+    ROS_C21,
+    ROS_C31,
+    ROS_C32,
+    ROS_C41,
+    ROS_C42,
+    ROS_C43,
+    ROS_E,
+    ROS_FAC_MAX,
+    ROS_FAC_MIN,
+    ROS_GAMMA,
+    ROS_M,
+    ROS_SAFETY,
+    ROS_SCALE_FLOOR,
     SCHEME_CODES,
 )
 
@@ -38,6 +61,10 @@ from .errors import BadInput, UnstableStep
 
 SCHEMES = tuple(SCHEME_CODES)
 _MAX_SUBSTEPS = 2 ** 27  # flags encode 8·substep + reason in an int32
+#: defaults of the adaptive scheme (NumericsParams.rtol, the absolute tolerance factor, the step budget)
+DEFAULT_RTOL = 1e-6
+ATOL_REL = 1e-2
+MAX_ADAPTIVE_STEPS = 1_000_000
 
 
 def substeps_for(t_span_days: float, dt_day: float) -> tuple[int, float]:
@@ -83,10 +110,24 @@ def _check_inputs(state, mu, member, params_matrix):
     return y, m, mem, prm
 
 
+def check_tolerance(rtol: float) -> float:
+    """The adaptive scheme's relative tolerance, checked (finite, in [1e-12, 1e-2])."""
+    if not (isinstance(rtol, (int, float)) and math.isfinite(rtol) and 1e-12 <= rtol <= 1e-2):
+        raise BadInput(f"the relative tolerance rtol = {rtol!r} of scheme 'ros4' must lie in [1e-12, 1e-2]; "
+                       "use e.g. 1e-6.")
+    return float(rtol)
+
+
 def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int):
     bad = np.flatnonzero(flags)
     first = bad[np.argmin(flags[bad] >> 3)]
     k, reason = int(flags[first] >> 3), int(flags[first] & 7)
+    if scheme in ADAPTIVE_SCHEMES:
+        why = ("the state became non-finite at every trial step size" if reason & FLAG_NONFINITE
+               else f"the step budget ({nsteps}) ran out or the step size fell below 1e-12 of the interval")
+        raise UnstableStep(f"adaptive scheme {scheme!r} failed after {k} accepted steps in RVE {first} "
+                           f"({bad.size} RVE(s) affected): {why}; check the parameters and the stimulus mu, "
+                           "or loosen numerics.rtol.")
     why = []
     if reason & FLAG_NONFINITE:
         why.append("the state became non-finite")
@@ -94,7 +135,7 @@ def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int):
         why.append("a cell density went negative beyond round-off")
     if reason & FLAG_STIFF:
         why.append(f"a loss rate times dt exceeded RK4's stability limit {RK4_REAL_STABILITY}")
-    fix = ("use the default scheme 'mprk22' or reduce dt to <= 0.25 day" if scheme == "rk4"
+    fix = ("use the default scheme 'ros4' or 'mprk22', or reduce dt to <= 0.25 day" if scheme == "rk4"
            else "reduce dt, and check the parameters and the stimulus mu")
     raise UnstableStep(f"unstable cell substep with scheme {scheme!r} at dt = {dt:.6g} day: {'; '.join(why)} "
                        f"at substep {k + 1} of {nsteps} (t = {k * dt:.6g} days into the interval) in RVE {first} "
@@ -106,16 +147,22 @@ class CellIntegrator:
 
     Args:
         params_matrix: packed parameters ``(K, P)`` (or one row ``(P,)``) from :func:`taichi_bone.cells.pack_parameters`.
-        scheme: ``"mprk22"`` (default), ``"rk4"`` or ``"si_euler"``.
+        scheme: ``"ros4"`` (adaptive, the default of ``NumericsParams``), ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
+        rtol: relative tolerance of the adaptive scheme (ignored by the others).
 
     Taichi must be initialised (:func:`taichi_bone.runtime.init`) before :meth:`advance` is called.
+    After each call, ``last_steps`` holds the steps of every RVE: ``(n, 2)`` accepted and rejected steps for
+    ``ros4``, the number of substeps for the others.
     """
 
-    def __init__(self, params_matrix, scheme: str = "mprk22"):
+    def __init__(self, params_matrix, scheme: str = "ros4", rtol: float = DEFAULT_RTOL):
         self.params = C.check_packed(params_matrix)
         self.scheme = scheme
         self.code = scheme_code(scheme)
+        self.adaptive = scheme in ADAPTIVE_SCHEMES
+        self.rtol = check_tolerance(rtol)
         self.last_flags: np.ndarray | None = None
+        self.last_steps: np.ndarray | None = None
 
     def advance(self, state, mu, member, t_span_days: float, dt: float, out=None) -> np.ndarray:
         """Advance ``state`` by ``t_span_days`` with substeps ``≤ dt`` and μ frozen.
@@ -125,7 +172,8 @@ class CellIntegrator:
             mu: ``(n,)`` stimulus (or a scalar).
             member: ``(n,)`` ensemble member of each RVE (row of the parameter matrix; or a scalar).
             t_span_days: interval length [day].
-            dt: requested substep [day]; the effective one is ``span/ceil(span/dt)``.
+            dt: requested substep [day]; the effective one is ``span/ceil(span/dt)``. For ``ros4``: the first
+                trial step of every RVE.
             out: optional C-contiguous float64 ``(n, 5)`` array to write into (may be ``state`` itself).
 
         Returns:
@@ -145,9 +193,18 @@ class CellIntegrator:
             if out is not y:
                 np.copyto(out, y)
         flags = np.zeros(y.shape[0], dtype=np.int32)
-        if nsteps > 0 and y.shape[0] > 0:
-            K.advance(out, m, mem, self.params, nsteps, dt_eff, self.code, flags)
+        if self.adaptive:
+            steps = np.zeros((y.shape[0], 2), dtype=np.int32)
+            if nsteps > 0 and y.shape[0] > 0:
+                K.advance_adaptive(out, m, mem, self.params, float(t_span_days), float(dt), self.rtol, ATOL_REL,
+                                   MAX_ADAPTIVE_STEPS, flags, steps)
+            nsteps = MAX_ADAPTIVE_STEPS
+        else:
+            steps = np.full(y.shape[0], nsteps, dtype=np.int32)
+            if nsteps > 0 and y.shape[0] > 0:
+                K.advance(out, m, mem, self.params, nsteps, dt_eff, self.code, flags)
         self.last_flags = flags
+        self.last_steps = steps
         if np.any(flags):
             _raise_unstable(flags, self.scheme, dt_eff, nsteps)
         return out
@@ -192,8 +249,71 @@ def _substep_numpy(y, mu, rows, dt, code):
     return ynew, reason
 
 
+def _ros4_step_numpy(y, fy, J, mu, rows, h):
+    """One ROS4 step for every row (h: (n,)); the twin of ``kernels.cells.ros4_step``."""
+    G = np.eye(C.N_STATE) / (h * ROS_GAMMA)[:, None, None] - J
+    Gi = np.linalg.inv(G)  # (n, 5, 5): four solves with the same matrix
+
+    def solve(b):
+        return np.einsum("nij,nj->ni", Gi, b)
+    ih = (1.0 / h)[:, None]
+    k1 = solve(fy)
+    k2 = solve(C.rhs_clipped(y + ROS_A21 * k1, mu, rows) + ROS_C21 * ih * k1)
+    f3 = C.rhs_clipped(y + ROS_A31 * k1 + ROS_A32 * k2, mu, rows)
+    k3 = solve(f3 + ih * (ROS_C31 * k1 + ROS_C32 * k2))
+    k4 = solve(f3 + ih * (ROS_C41 * k1 + ROS_C42 * k2 + ROS_C43 * k3))
+    ks = (k1, k2, k3, k4)
+    return y + sum(m * k for m, k in zip(ROS_M, ks)), sum(e * k for e, k in zip(ROS_E, ks))
+
+
+def _ros4_numpy(y, mu, rows, span, h0, rtol):
+    """Vectorised adaptive ROS4 over RVEs, each with its own time and step (the kernel's decisions)."""
+    n = y.shape[0]
+    atol = rtol * ATOL_REL * np.maximum(np.abs(y), np.asarray(ROS_SCALE_FLOOR))
+    t = np.zeros(n)
+    h = np.full(n, min(h0, span))
+    steps = np.zeros((n, 2), dtype=np.int64)
+    flags = np.zeros(n, dtype=np.int32)
+    fy = C.rhs_clipped(y, mu, rows)
+    J = C.jacobian(y, mu, rows)
+    active = span - t > 1e-12 * span
+    while np.any(active):
+        ia = np.flatnonzero(active)
+        last = h[ia] >= (span - t[ia]) * (1.0 - 1e-9)
+        hh = np.where(last, span - t[ia], h[ia])
+        with np.errstate(all="ignore"):
+            ynew, err = _ros4_step_numpy(y[ia], fy[ia], J[ia], mu[ia], rows[ia], hh)
+            yc = _clip(ynew.copy())
+            sc = atol[ia] + rtol * np.maximum(np.abs(y[ia]), np.abs(yc))
+            en = np.sqrt(np.mean(((yc - _clip(ynew - err)) / sc) ** 2, axis=1))
+            bad = ~np.all(np.isfinite(ynew), axis=1) | np.any(ynew[:, :4] < -sc[:, :4], axis=1) | ~np.isfinite(en)
+            fac = np.where((en > 0.0) & ~bad,
+                           np.clip(ROS_SAFETY * en ** -0.25, ROS_FAC_MIN, ROS_FAC_MAX), ROS_FAC_MAX)
+        acc = ~bad & (en <= 1.0)
+        ja = ia[acc]
+        if ja.size:
+            y[ja] = yc[acc]
+            t[ja] = np.where(last[acc], span, t[ja] + hh[acc])
+            steps[ja, 0] += 1
+            fy[ja] = C.rhs_clipped(y[ja], mu[ja], rows[ja])
+            J[ja] = C.jacobian(y[ja], mu[ja], rows[ja])
+            h[ja] = np.where(last[acc], np.maximum(h[ja], hh[acc] * fac[acc]), hh[acc] * fac[acc])
+        jr = ia[~acc]
+        if jr.size:
+            steps[jr, 1] += 1
+            h[jr] = hh[~acc] * np.where(bad[~acc], ROS_FAC_MIN, np.minimum(fac[~acc], 1.0))
+            stop = (steps[jr].sum(axis=1) >= MAX_ADAPTIVE_STEPS) | (h[jr] < 1e-12 * span)
+            flags[jr[stop]] = (8 * steps[jr[stop], 0] + np.where(bad[~acc][stop], FLAG_NONFINITE, FLAG_STIFF)
+                               ).astype(np.int32)
+        active = (span - t > 1e-12 * span) & (flags == 0)
+        over = active & (steps.sum(axis=1) >= MAX_ADAPTIVE_STEPS)
+        flags[over] = (8 * steps[over, 0] + FLAG_STIFF).astype(np.int32)
+        active &= ~over
+    return y, flags, steps
+
+
 def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: float,
-                  scheme: str = "mprk22") -> np.ndarray:
+                  scheme: str = "ros4", rtol: float = DEFAULT_RTOL) -> np.ndarray:
     """Vectorised NumPy implementation of the kernel schemes (same substeps, clipping and flags).
 
     Args:
@@ -201,7 +321,8 @@ def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: floa
         mu: ``(n,)`` or scalar stimulus; member: ``(n,)`` or scalar member index.
         params_matrix: ``(K, P)`` packed parameters.
         t_span_days, dt: interval [day] and requested substep [day].
-        scheme: ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
+        scheme: ``"ros4"`` (default), ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
+        rtol: relative tolerance of ``ros4``.
 
     Returns:
         The new state ``(n, 5)``.
@@ -210,10 +331,18 @@ def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: floa
         UnstableStep: as :meth:`CellIntegrator.advance`.
     """
     code = scheme_code(scheme)
+    rtol = check_tolerance(rtol)
     y, m, mem, prm = _check_inputs(state, mu, member, params_matrix)
     nsteps, dt_eff = substeps_for(float(t_span_days), float(dt))
     rows = prm[mem]
     y = y.copy()
+    if scheme in ADAPTIVE_SCHEMES:
+        if nsteps == 0 or y.shape[0] == 0:
+            return y
+        y, flags, _ = _ros4_numpy(y, m, rows, float(t_span_days), float(dt), rtol)
+        if np.any(flags):
+            _raise_unstable(flags, scheme, dt_eff, MAX_ADAPTIVE_STEPS)
+        return y
     active = np.ones(y.shape[0], dtype=bool)
     flags = np.zeros(y.shape[0], dtype=np.int32)
     for k in range(nsteps):

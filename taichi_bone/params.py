@@ -178,10 +178,15 @@ class HormoneParams(_Checked):
 class NumericsParams(_Checked):
     """Time integration (MODEL_SPEC §11)."""
 
-    scheme: str = param("mprk22", "-", "integrator", "[D] MODEL_SPEC §11", choices=("mprk22", "rk4", "si_euler"),
-                        doc="mprk22: 2nd-order modified Patankar-RK (default); rk4: explicit check; "
-                            "si_euler: 1st-order semi-implicit Euler (comparison only)")
-    dt_day: float = param(0.25, "day", "Δt (cells)", "[D] fixed substep", lo=1e-4, hi=5.0)
+    scheme: str = param("ros4", "-", "integrator", "[D] MODEL_SPEC §11 (ros4: this package)",
+                        choices=("mprk22", "rk4", "si_euler", "ros4"),
+                        doc="mprk22: 2nd-order modified Patankar-RK, fixed substep; rk4: explicit check; "
+                            "si_euler: 1st-order semi-implicit Euler (comparison only); ros4 (default): adaptive "
+                            "L-stable 4th-order Rosenbrock to rtol")
+    dt_day: float = param(0.25, "day", "Δt (cells)", "[D] fixed substep (ros4: first trial step of each "
+                          "interval)", lo=1e-4, hi=5.0)
+    rtol: float = param(1e-6, "-", "rtol (cells)", "[D] relative tolerance of ros4 (other schemes ignore it)",
+                        lo=1e-12, hi=1e-2)
     dt_mech_day: float = param(730.0, "day", "Δt (mechanics)", "[P] App. B", lo=1.0, hi=36500.0)
     positivity_floor: float = param(1e-30, "-", "Patankar division guard", "[A] MODEL_SPEC §11", **POS)
 

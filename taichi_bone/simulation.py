@@ -96,8 +96,8 @@ class Simulation:
         self.K = len(self.members)
         num = self.members[0].numerics
         for p in self.members[1:]:
-            if (p.numerics.scheme, p.numerics.dt_day) != (num.scheme, num.dt_day):
-                raise BadInput("all ensemble members must share numerics.scheme and numerics.dt_day; "
+            if (p.numerics.scheme, p.numerics.dt_day, p.numerics.rtol) != (num.scheme, num.dt_day, num.rtol):
+                raise BadInput("all ensemble members must share numerics.scheme, numerics.dt_day and numerics.rtol; "
                                "run different substeps as separate simulations")
         self.section = section
         self.scenario = scenario
@@ -131,6 +131,7 @@ class Simulation:
         self._rows0 = [cells.pack_parameters(p) for p in self.members]   # for turnover: kres, kform
         self.scheme = num.scheme
         self.dt_day = num.dt_day
+        self.rtol = num.rtol
         self.n_substeps_done = 0
 
     # ----------------------------------------------------------------------------------------- mechanics
@@ -233,9 +234,10 @@ class Simulation:
                 span = t - self.t_day
                 t0 = time.perf_counter()
                 flat = self.state.reshape(-1, 5)   # a view: the kernel updates self.state in place
-                CellIntegrator(self._parameter_matrix(), self.scheme).advance(
-                    flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat)
-                nsteps = substeps_for(span, self.dt_day)[0]
+                integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
+                integ.advance(flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat)
+                # fixed schemes: the substeps; ros4: the accepted steps of the slowest RVE (the critical path)
+                nsteps = int(integ.last_steps[:, 0].max()) if integ.adaptive else substeps_for(span, self.dt_day)[0]
                 if self.n_substeps_done == 0:
                     compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
                 self.n_substeps_done += nsteps

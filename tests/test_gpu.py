@@ -16,7 +16,9 @@ def test_runtime_is_cuda():
     assert runtime.current().arch == "cuda"
 
 
-def test_cell_kernel_on_cuda_matches_numpy_twin():
+@pytest.mark.parametrize("scheme, tol", [("mprk22", 1e-10), ("ros4", 1e-7)])
+def test_cell_kernel_on_cuda_matches_numpy_twin(scheme, tol):
+    """ros4: the step-size decisions may differ in the last digits on the GPU (contracted multiply-adds)."""
     from taichi_bone.integrators import CellIntegrator, advance_numpy
     rng = np.random.default_rng(3)
     p = preset("paper")
@@ -25,9 +27,9 @@ def test_cell_kernel_on_cuda_matches_numpy_twin():
     state = cells.steady_state(f, p)
     mu = rng.uniform(-0.9, 0.5, f.size)
     member = np.zeros(f.size, np.int32)
-    ref = advance_numpy(state.copy(), mu, member, prm, 30.0, 0.25)
-    out = CellIntegrator(prm).advance(state.copy(), mu, member, 30.0, 0.25)
-    np.testing.assert_allclose(out, ref, rtol=1e-10, atol=1e-20)
+    ref = advance_numpy(state.copy(), mu, member, prm, 30.0, 0.25, scheme)
+    out = CellIntegrator(prm, scheme).advance(state.copy(), mu, member, 30.0, 0.25)
+    np.testing.assert_allclose(out, ref, rtol=tol, atol=1e-20)
 
 
 def test_beam_on_cuda_matches_numpy_twin():
