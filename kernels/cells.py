@@ -55,6 +55,8 @@ ROS_C21, ROS_C31, ROS_C32 = -7.137615036412310, 2.580708087951457, 0.65159500764
 ROS_C41, ROS_C42, ROS_C43 = -2.137148994382534, -0.3214669691237626, -0.6949742501781779
 ROS_M = (2.255570073418735, 0.2870493262186792, 0.4353179431840180, 1.093502252409163)
 ROS_E = (-0.2815431932141155, -0.07276199124938920, -0.1082196201495311, -1.093502252409163)
+#: RVEs per parallel block of the adaptive kernel (RVEs differ in their number of steps)
+ADAPTIVE_BLOCK_DIM = 16
 #: step-size controller: h_new = h·clip(SAFETY·err^(-1/4), FAC_MIN, FAC_MAX) (Hairer & Wanner §IV.8)
 ROS_SAFETY = 0.9
 ROS_FAC_MIN = 0.2
@@ -541,7 +543,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
             step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite).
         steps: (n, 2) int32 output: accepted and rejected steps of each RVE.
     """
-    ti.loop_config(block_dim=16)
+    ti.loop_config(block_dim=ADAPTIVE_BLOCK_DIM)
     for i in range(state.shape[0]):
         c, y = load_rve(state, mu, member, params, i)
         atol = vec5(0.0)

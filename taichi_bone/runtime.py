@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 from .errors import BadInput
@@ -33,6 +34,28 @@ class RuntimeInfo:
 
 
 _current: RuntimeInfo | None = None
+
+
+_blas_controller = None
+
+
+@contextmanager
+def single_threaded_blas():
+    """Run the block (or, as a decorator, the function) with NumPy's and SciPy's BLAS on one thread.
+
+    The simulation's NumPy work between kernel launches (beam theory, micromechanics, snapshots) is small;
+    with a multi-threaded OpenBLAS, its worker threads keep spinning for a while after every call and take a
+    core away from the next Taichi launch (measured: the 0.8 mm section's cell kernel ran at one-thread speed,
+    369 vs 263 ns per RVE-step). ``threadpoolctl`` sets and restores the limit; results are unchanged.
+    """
+    global _blas_controller
+    from threadpoolctl import ThreadpoolController
+    if _blas_controller is None:
+        import numpy  # noqa: F401  (load the BLAS libraries before the controller looks for them)
+        import scipy.linalg  # noqa: F401
+        _blas_controller = ThreadpoolController()
+    with _blas_controller.limit(limits=1, user_api="blas"):
+        yield
 
 
 def _import_taichi():

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import beam as beam_mod
 from . import cells, stimulus
+from .runtime import single_threaded_blas
 from .errors import BadInput
 from .integrators import CellIntegrator, substeps_for
 from .params import PRESET_NOTES, ModelParams
@@ -88,6 +89,7 @@ class Simulation:
         fbm_cap: optional cap on the initial fbm (MODEL_SPEC §11 sensitivity run, e.g. 0.98).
     """
 
+    @single_threaded_blas()
     def __init__(self, section: Section, members: Sequence[ModelParams], scenario: Scenario,
                  labels: Sequence[str] | None = None, fbm_cap: float | None = None):
         if not members:
@@ -210,6 +212,7 @@ class Simulation:
         return np.array([int(low.sum()) if p.bone.s_f > 1 else 0 for p in self.members])
 
     # ----------------------------------------------------------------------------------------- loop
+    @single_threaded_blas()
     def run(self, on_snapshot: Callable[[Snapshot], None] | None = None, keep_fields: bool = False,
             progress: Callable[[float, float], None] | None = None, extra_times: Sequence[float] = (),
             start_day: float = 0.0) -> RunRecord:
