@@ -516,3 +516,48 @@ def rhs_clipped(state, mu, prm) -> np.ndarray:
     F = np.where(np.abs(F) <= ROUNDOFF_CANCEL * np.maximum(P, D), 0.0, F)
     F[..., FBM] = np.where(fbm_pinned(state, prm), 0.0, F[..., FBM])
     return F
+
+
+def max_growth_rate(fbm, prm) -> np.ndarray:
+    """Largest real part [1/day] of the eigenvalues of the Jacobian at the calibrated steady state of each fbm
+    (μ = 0, the parameters of ``prm``; MODEL_SPEC §5.3, §11). Positive: the steady state is linearly unstable."""
+    f = np.atleast_1d(np.asarray(fbm, dtype=np.float64))
+    y = steady_state(f, prm)
+    return np.linalg.eigvals(jacobian(y, 0.0, prm)).real.max(axis=-1)
+
+
+def unstable_bands(prm, rate_per_day: float = 1e-6) -> tuple[tuple[float, float], ...]:
+    """fbm intervals of (0, 1) where the calibrated steady state is linearly unstable (largest real eigenvalue of
+    the Jacobian above ``rate_per_day``; the default, an e-folding time of 2700 years, is far above the
+    round-off level |λ| < 1e-9 /day of the neutral fbm mode), edges bisected to 1e-6 relative.
+
+    For the paper preset (s_f = 100) this finds the band near 1 that MODEL_SPEC §11 places "above about 0.985"
+    (it starts at fbm ≈ 0.9805) and a band 0 < fbm ≲ 1e-3 from the beta dome's infinite slope at 0⁺; for the
+    consistent preset only a band below ≈ 5e-6. Returns ``((lo, hi), ...)`` in increasing order.
+    """
+    grid = np.unique(np.r_[np.geomspace(1e-9, 0.05, 120), np.linspace(0.05, 0.95, 91),
+                           1.0 - np.geomspace(0.05, 1e-7, 120)])
+    bad = max_growth_rate(grid, prm) > rate_per_day
+
+    def edge(a, b):  # a and b on different sides; bisect in log space near 0 and 1
+        ga = bool(max_growth_rate(a, prm)[0] > rate_per_day)
+        for _ in range(40):
+            m = math.sqrt(a * b) if b < 0.5 else 1.0 - math.sqrt((1.0 - a) * (1.0 - b))
+            if bool(max_growth_rate(m, prm)[0] > rate_per_day) == ga:
+                a = m
+            else:
+                b = m
+            if abs(b - a) <= 1e-6 * min(a, 1.0 - b, b):
+                break
+        return 0.5 * (a + b)
+
+    bands, start = [], (0.0 if bad[0] else None)
+    for i in range(1, grid.size):
+        if bad[i] and not bad[i - 1]:
+            start = edge(grid[i - 1], grid[i])
+        elif bad[i - 1] and not bad[i]:
+            bands.append((start, edge(grid[i - 1], grid[i])))
+            start = None
+    if start is not None:
+        bands.append((start, 1.0))
+    return tuple((float(a), float(b)) for a, b in bands)

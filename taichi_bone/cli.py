@@ -102,16 +102,20 @@ def cmd_run(args):
     summary = run_case(section, cfg.params, scen, out, progress=not args.quiet,
                        dumps=cfg.run.dump_pictures and not args.no_dumps, config_toml=saved.to_toml(),
                        resume=cfg.run.resume, fbm_cap=_cap(cfg), runtime_info=rt.to_dict())
-    n_hi = summary.get("n_rve_start_above_0.985", [0])[0]
+    n_hi = summary.get("n_rve_start_unstable_high", [0])[0]
     _say(args, f"total bone area {summary['bone_area_initial_mm2'][0]:.2f} -> {summary['bone_area_final_mm2'][0]:.2f}"
                f" mm² ({100 * summary['relative_area_change_final'][0]:+.3f} %) in {summary['wall_s']:.2f} s")
+    bands = summary.get("unstable_fbm_bands", [[]])[0]
+    high = [b for b in bands if b[0] >= 0.5]
+    low = [b for b in bands if b[0] < 0.5]
     if n_hi:
-        _say(args, f"note: {n_hi} RVEs start above fbm 0.985, where the paper preset is unstable (MODEL_SPEC §11); "
-                   "see --fbm-cap for a sensitivity run")
-    n_lo = summary.get("n_rve_start_in_0_to_1e-3", [0])[0]
+        _say(args, f"note: {n_hi} RVEs start above fbm {high[0][0]:.4f}, where this preset's steady state is "
+                   "linearly unstable (computed from the Jacobian; MODEL_SPEC §11 says about 0.985); see --fbm-cap "
+                   "for a sensitivity run")
+    n_lo = summary.get("n_rve_start_unstable_low", [0])[0]
     if n_lo:
-        _say(args, f"note: {n_lo} RVEs start with 0 < fbm < 1e-3, where the paper preset's steady state is also "
-                   "unstable (the dome's slope is infinite at 0); such values are usually scan round-off")
+        _say(args, f"note: {n_lo} RVEs start with 0 < fbm < {low[0][1]:.2g}, where this preset's steady state is "
+                   "also unstable (the dome's slope is infinite at 0); such values are usually scan round-off")
     return 0
 
 

@@ -25,7 +25,7 @@ from .errors import BadInput
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import Scenario
 from .section import Section
-from .simulation import Simulation
+from .simulation import Simulation, instability_bands
 
 
 def progress_bar(total_days: float, enabled: bool, desc: str):
@@ -127,9 +127,12 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
                "bone_area_initial_mm2": rec.bone_area_mm2[:, 0].tolist(),
                "bone_area_final_mm2": rec.bone_area_mm2[:, -1].tolist(),
                "relative_area_change_final": rel[:, -1].tolist(),
-               "n_rve_start_above_0.985": rec.n_unstable_start.tolist(),
-               "n_rve_start_in_0_to_1e-3": sim.n_unstable_low_start().tolist(),
+               "unstable_fbm_bands": [list(map(list, instability_bands(p))) for p in members],
+               "n_rve_start_unstable_high": rec.n_unstable_start.tolist(),
+               "n_rve_start_unstable_low": sim.n_unstable_low_start().tolist(),
+               "scheme": members[0].numerics.scheme, "rtol": members[0].numerics.rtol,
                "wall_s": wall, "first_launch_s_incl_compile": rec.compile_s, "substeps": rec.n_substeps,
+               "rve_steps": rec.rve_steps,
                "result": str(nc_path), "gif": str(gif) if gif else None}
     yearly = [i for i, t in enumerate(rec.times_day) if abs(t - 365.0) < 1e-6]
     if yearly:

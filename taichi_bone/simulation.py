@@ -16,6 +16,7 @@ state beyond the Taichi runtime.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -25,10 +26,10 @@ import numpy as np
 
 from . import beam as beam_mod
 from . import cells, stimulus
-from .runtime import single_threaded_blas
 from .errors import BadInput
 from .integrators import CellIntegrator, substeps_for
 from .params import PRESET_NOTES, ModelParams
+from .runtime import single_threaded_blas
 from .scenarios import Scenario
 from .section import Section
 
@@ -56,8 +57,9 @@ class RunRecord:
     wall_s: float = 0.0
     compile_s: float = 0.0
     n_rve: int = 0
-    n_substeps: int = 0
-    n_unstable_start: np.ndarray | None = None      # (K,) RVEs starting above the paper-preset instability band
+    n_substeps: int = 0                   # substeps (ros4: accepted steps of the slowest RVE, summed over launches)
+    rve_steps: int = 0                    # accepted steps summed over all RVEs (fixed schemes: n_rve·n_substeps)
+    n_unstable_start: np.ndarray | None = None      # (K,) RVEs starting in the unstable band near fbm = 1
 
     def relative_area_change(self) -> np.ndarray:
         """(K, T) ``A(t)/A(0) - 1``."""
@@ -70,11 +72,16 @@ class RunRecord:
         return self.bone_area_mm2[:, i]
 
 
-#: MODEL_SPEC §11: with s_f = 100 the steady state is linearly unstable above about this fbm (beta dome).
-PAPER_INSTABILITY_FBM = 0.985
-#: Found here (Jacobian eigenvalues of the steady state, beta dome): the infinite slope of the dome at 0+
-#: also makes 0 < fbm < ~1e-3 unstable with s_f = 100 (< ~5e-6 with s_f = 1); fbm = 0 itself is a fixed point.
-PAPER_INSTABILITY_LOW_FBM = 1e-3
+@functools.lru_cache(maxsize=64)
+def _bands_of_row(row_bytes: bytes) -> tuple:
+    return cells.unstable_bands(np.frombuffer(row_bytes, dtype=np.float64))
+
+
+def instability_bands(p: ModelParams) -> tuple[tuple[float, float], ...]:
+    """fbm intervals where the calibrated healthy steady state of ``p`` is linearly unstable (computed from the
+    Jacobian by :func:`taichi_bone.cells.unstable_bands`; cached per parameter set). Paper preset:
+    (0, 1.05e-3) and (0.9807, 1); MODEL_SPEC §11 gives "above about 0.985" for the upper band."""
+    return _bands_of_row(np.ascontiguousarray(cells.pack_parameters(p), dtype=np.float64).tobytes())
 
 
 class Simulation:
@@ -135,6 +142,7 @@ class Simulation:
         self.dt_day = num.dt_day
         self.rtol = num.rtol
         self.n_substeps_done = 0
+        self.rve_steps_done = 0
 
     # ----------------------------------------------------------------------------------------- mechanics
     def _beam(self, k: int, load_factor: float, fbm: np.ndarray | None = None):
@@ -201,15 +209,20 @@ class Simulation:
              "kappa3_per_m": np.array([b.kappa3_per_m for b in self._last_beam])}
         return Snapshot(self.t_day, f, s, mechanics_update)
 
+    def _n_in_bands(self, high: bool) -> np.ndarray:
+        out = []
+        for p in self.members:
+            bands = [b for b in instability_bands(p) if (b[0] >= 0.5) == high]
+            out.append(int(sum(((self.fbm0 > lo) & (self.fbm0 < hi)).sum() for lo, hi in bands)))
+        return np.array(out)
+
     def n_unstable_start(self) -> np.ndarray:
-        """(K,) RVEs whose initial fbm lies in the paper-preset instability band (s_f > 1; MODEL_SPEC §11)."""
-        return np.array([int((self.fbm0 > PAPER_INSTABILITY_FBM).sum()) if p.bone.s_f > 1 else 0
-                         for p in self.members])
+        """(K,) RVEs whose initial fbm lies in an unstable band near 1 (:func:`instability_bands`; MODEL_SPEC §11)."""
+        return self._n_in_bands(high=True)
 
     def n_unstable_low_start(self) -> np.ndarray:
-        """(K,) RVEs starting in the low unstable band 0 < fbm < 1e-3 (s_f > 1; see PAPER_INSTABILITY_LOW_FBM)."""
-        low = (self.fbm0 > 0) & (self.fbm0 < PAPER_INSTABILITY_LOW_FBM)
-        return np.array([int(low.sum()) if p.bone.s_f > 1 else 0 for p in self.members])
+        """(K,) RVEs starting in an unstable band near 0 (paper preset 0 < fbm < ~1e-3: the dome's infinite slope)."""
+        return self._n_in_bands(high=False)
 
     # ----------------------------------------------------------------------------------------- loop
     @single_threaded_blas()
@@ -244,6 +257,7 @@ class Simulation:
                 if self.n_substeps_done == 0:
                     compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
                 self.n_substeps_done += nsteps
+                self.rve_steps_done += int(integ.last_steps[:, 0].sum()) if integ.adaptive else nsteps * flat.shape[0]
                 self.t_day = float(t)
             updated = False
             if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
@@ -266,6 +280,7 @@ class Simulation:
         return RunRecord(times_day=np.asarray(times), bone_area_mm2=np.stack(areas, axis=1), labels=self.labels,
                          snapshots=snaps, wall_s=time.perf_counter() - t_wall, compile_s=compile_s,
                          n_rve=self.K * self.n, n_substeps=self.n_substeps_done,
+                         rve_steps=self.rve_steps_done,
                          n_unstable_start=self.n_unstable_start())
 
     def restore(self, t_day: float, fields: dict) -> None:

@@ -7,7 +7,7 @@ import pytest
 
 from taichi_bone import calibration, scenarios, studies
 from taichi_bone.params import preset
-from taichi_bone.simulation import Simulation
+from taichi_bone.simulation import Simulation, instability_bands
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,10 @@ def test_ensemble_members_equal_separate_runs(young, paper):
 def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):
     sim = Simulation(young, [paper], scenarios.osteoporosis(1.0))
     n_hi = int(sim.n_unstable_start()[0])
-    assert n_hi == int((sim.fbm0 > 0.985).sum())
+    (lo0, hi0), (lo1, hi1) = instability_bands(paper)          # computed from the Jacobian
+    assert hi0 == pytest.approx(1.05e-3, rel=0.05) and lo1 == pytest.approx(0.9807, abs=5e-4) and hi1 == 1.0
+    assert n_hi == int((sim.fbm0 > lo1).sum()) > int((sim.fbm0 > 0.985).sum())   # the spec's 0.985 misses some
+    assert sim.n_unstable_low_start()[0] == int(((sim.fbm0 > 0) & (sim.fbm0 < hi0)).sum())
     capped = Simulation(young, [paper], scenarios.osteoporosis(1.0), fbm_cap=0.98)
     assert capped.fbm0.max() <= 0.98
     assert capped.n_unstable_start()[0] == 0
@@ -150,3 +153,29 @@ def test_steady_state_stability_bands_of_the_paper_preset():
         assert max_real_eig(f, paper) < 1e-6, f
     for f in (1e-4, 0.5, 0.99):
         assert max_real_eig(f, consistent) < 1e-6, f
+
+
+def test_computed_instability_bands_agree_with_finite_difference_eigenvalues():
+    """cells.unstable_bands (analytic Jacobian, bisection) against central-difference Jacobians at the edges."""
+    from taichi_bone import cells
+
+    def max_real_eig(f, prm):
+        y0 = cells.steady_state(np.array([f]), prm)[0]
+        J = np.zeros((5, 5))
+        for j in range(5):
+            h = 1e-6 * max(abs(y0[j]), 1e-30)
+            yp, ym = y0.copy(), y0.copy()
+            yp[j] += h
+            ym[j] -= h
+            J[:, j] = (cells.rhs(yp[None], np.zeros(1), prm)[0] - cells.rhs(ym[None], np.zeros(1), prm)[0]) / (2 * h)
+        return np.linalg.eigvals(J).real.max()
+
+    for name in ("paper", "consistent"):
+        prm = cells.pack_parameters(preset(name))
+        bands = cells.unstable_bands(prm)
+        assert bands[0][0] == 0.0 and bands[-1][1] == 1.0
+        for lo, hi in bands:
+            inside = np.sqrt(lo * hi) if lo > 0 else hi / 10
+            assert max_real_eig(inside, prm) > 1e-6, (name, lo, hi)
+            for out in ([hi * 1.05] if hi < 0.5 else []) + ([lo - 2e-3 * (1 - lo)] if lo > 0.5 else []):
+                assert max_real_eig(out, prm) < 1e-6, (name, out)
