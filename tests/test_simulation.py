@@ -128,22 +128,27 @@ def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):
     assert capped.n_unstable_start()[0] == 0
 
 
+def _fd_max_real_eig(f, prm):
+    """Largest real eigenvalue of a central-difference Jacobian at the steady state of fbm f (independent of
+    cells.jacobian)."""
+    from taichi_bone import cells
+    y0 = cells.steady_state(np.array([f]), prm)[0]
+    J = np.zeros((5, 5))
+    for j in range(5):
+        h = 1e-6 * max(abs(y0[j]), 1e-30)
+        yp, ym = y0.copy(), y0.copy()
+        yp[j] += h
+        ym[j] -= h
+        J[:, j] = (cells.rhs(yp[None], np.zeros(1), prm)[0] - cells.rhs(ym[None], np.zeros(1), prm)[0]) / (2 * h)
+    return np.linalg.eigvals(J).real.max()
+
+
 def test_steady_state_stability_bands_of_the_paper_preset():
     """Jacobian eigenvalues at the calibrated steady state: unstable above ~0.98 (MODEL_SPEC §11) and, found
     here, for 0 < fbm < ~1e-3 (the beta dome's infinite slope at 0+); stable in between; s_f = 1 is stable
     except for a band below ~1e-5."""
     from taichi_bone import cells
-
-    def max_real_eig(f, prm):
-        y0 = cells.steady_state(np.array([f]), prm)[0]
-        J = np.zeros((5, 5))
-        for j in range(5):
-            h = 1e-6 * max(abs(y0[j]), 1e-30)
-            yp, ym = y0.copy(), y0.copy()
-            yp[j] += h
-            ym[j] -= h
-            J[:, j] = (cells.rhs(yp[None], np.zeros(1), prm)[0] - cells.rhs(ym[None], np.zeros(1), prm)[0]) / (2 * h)
-        return np.linalg.eigvals(J).real.max()
+    max_real_eig = _fd_max_real_eig
 
     paper = cells.pack_parameters(preset("paper"))
     consistent = cells.pack_parameters(preset("consistent"))
@@ -158,17 +163,7 @@ def test_steady_state_stability_bands_of_the_paper_preset():
 def test_computed_instability_bands_agree_with_finite_difference_eigenvalues():
     """cells.unstable_bands (analytic Jacobian, bisection) against central-difference Jacobians at the edges."""
     from taichi_bone import cells
-
-    def max_real_eig(f, prm):
-        y0 = cells.steady_state(np.array([f]), prm)[0]
-        J = np.zeros((5, 5))
-        for j in range(5):
-            h = 1e-6 * max(abs(y0[j]), 1e-30)
-            yp, ym = y0.copy(), y0.copy()
-            yp[j] += h
-            ym[j] -= h
-            J[:, j] = (cells.rhs(yp[None], np.zeros(1), prm)[0] - cells.rhs(ym[None], np.zeros(1), prm)[0]) / (2 * h)
-        return np.linalg.eigvals(J).real.max()
+    max_real_eig = _fd_max_real_eig
 
     for name in ("paper", "consistent"):
         prm = cells.pack_parameters(preset(name))
