@@ -8,19 +8,21 @@
   launch minus the same launch warm);
 * ``precision``: the same run at the other precision (f32 against f64) in a subprocess (Taichi can be
   initialised once per process), with the relative difference of the 40-year area loss;
-* ``grid``: the same scenario at 0.8, 0.4, 0.2 and 0.1 mm with the simulated years scaled so that every
-  grid does the same number of RVE-years (cost per RVE-year should stay flat);
+* ``grid``: the same 40-year scenario at 0.8, 0.4, 0.2 and 0.1 mm (cost per RVE-year should stay flat; the
+  integration steps per RVE-year are reported beside it);
 * ``calibration``: the batched P_PTH^OP calibration (ensemble of candidates per launch) against the
   sequential one (Brent), same target and tolerance;
-* ``kernel``: the integrator kernel alone, RVE-substeps per second for 1e3 ... 1e6 RVEs;
+* ``kernel``: the integrator kernels alone: RVE-substeps per second of the fixed-substep kernel (mprk22) and
+  RVE-steps per second of the adaptive kernel (ros4, the default) for 1e3 ... 1e6 RVEs;
 * ``baselines``: the same work (every RVE of the 0.8 mm grid advanced one year at osteoporotic PTH) with the
-  kernel (default mprk22 at dt 0.25 d, and the high-accuracy configurations rk4 at dt 1 and 0.5 d of
-  :data:`KERNEL_CONFIGS`), the vectorised NumPy twin (:func:`taichi_bone.integrators.advance_numpy`) and SciPy
-  ``solve_ivp`` per-RVE loops from loose to tight tolerances (:data:`SCIPY_SETTINGS`; run on a subset and
-  scaled), errors against a tight Radau reference and, for each kernel configuration, the speed ratio to the
-  cheapest SciPy setting at least as accurate (equal accuracy);
-* ``peak``: the machine's float64 peak (NumPy matmul, Taichi FMA/div/exp/log throughput kernels) and the
-  kernel's distance from it, using the operation count of :data:`FLOPS_PER_SUBSTEP` (docs/benchmarks.md).
+  kernel in the configurations of :data:`KERNEL_CONFIGS` (the default ros4 at rtol 1e-6 first), the vectorised
+  NumPy twins of the same schemes (:func:`taichi_bone.integrators.advance_numpy`) and SciPy ``solve_ivp``
+  per-RVE loops from loose to tight tolerances (:data:`SCIPY_SETTINGS`; run on a subset and scaled), errors
+  against a tight Radau reference and, for each kernel configuration, the speed ratio to the cheapest SciPy
+  setting at least as accurate (equal accuracy);
+* ``peak``: the machine's float64 peak (NumPy matmul, Taichi FMA/div/exp/log throughput kernels) and each
+  kernel's distance from it, using the operation counts of :data:`FLOPS_PER_SUBSTEP` (mprk22) and
+  :data:`FLOPS_PER_ROS4_STEP` (docs/benchmarks.md).
 
 Every row records arch, precision, threads, grid / n_rve, substep, compile time separately from run time,
 and the git commit. ``quick=True`` runs a reduced version in seconds (tests).
@@ -49,6 +51,13 @@ GROUPS = ("sim", "precision", "grid", "calibration", "kernel", "baselines", "pea
 #: (each 42 mul, 25 add/sub, 11 div, 2 log, 1 exp, ``sources`` and the beta dome included) and the two
 #: Patankar stages (30 mul, 30 add, 10 div). Comparisons, min/max and the finiteness checks are not counted.
 FLOPS_PER_SUBSTEP = {"mul": 114, "add": 80, "div": 32, "log": 4, "exp": 2}
+#: Operations per accepted step of the adaptive scheme (ros4) for an RVE with 0 < fbm < 1, counted by hand in
+#: ``kernels/cells.py`` (docs/benchmarks.md): ``rhs_and_jacobian`` at the new state (``prod_dest_sources``
+#: 42/25/11/2/1, ``net_rate`` 5 mul 5 add, ``jacobian`` 91 mul, 35 add, 12 div, 2 log, 1 exp with the second
+#: ``sources`` call), two stage ``rhs`` (each 47/30/11/2/1), the 5×5 LU with partial pivoting (40 mul, 30 add,
+#: 5 div), four triangular solves (100 mul, 80 add), the stage combinations (97 mul, 85 add, 2 div) and the
+#: error norm and step control (13 mul, 23 add, 9 div/sqrt). Comparisons, selects and pivot swaps not counted.
+FLOPS_PER_ROS4_STEP = {"mul": 482, "add": 343, "div": 61, "log": 8, "exp": 4}
 
 _REF_RTOL = 1e-10           # the tight Radau reference of taichi_bone.reference
 _DAYS_PER_YEAR = 365.0
@@ -135,6 +144,7 @@ def _osteoporosis_run(spacing_mm: float, years: float, preset: str = "paper") ->
     fbm0 = sim.fbm0
     return {"section_s": t_section, "setup_s": t_setup, "run_s": rec.wall_s, "first_launch_s": rec.compile_s,
             "wall_s": t_setup + rec.wall_s, "n_rve": int(rec.n_rve), "n_substeps": int(rec.n_substeps),
+            "rve_steps": int(rec.rve_steps), "scheme": p.numerics.scheme, "rtol": float(p.numerics.rtol),
             "dt_day": float(p.numerics.dt_day), "years": float(years), "spacing_mm": float(spacing_mm),
             "loss": float(-rec.relative_area_change()[0, -1]),
             "active_fraction": float(np.mean((fbm0 > 0.0) & (fbm0 < 1.0)))}
@@ -241,29 +251,32 @@ def bench_precision(env, commit, quick: bool, sim_info: dict | None) -> list:
 
 
 def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
-    """Same scenario on finer grids, equal RVE-years per grid (years scaled by n_0.8 / n)."""
-    from .scan import bundled_section
+    """The same scenario (40 years) on every grid; cost per RVE-year and integration steps per RVE-year."""
     spacings = (0.8, 0.4) if quick else (0.8, 0.4, 0.2, 0.1)
-    years_08 = 0.5 if quick else 40.0
-    n08 = bundled_section("young", spacing_mm=0.8).nodes()[0].size
+    years = 0.5 if quick else 40.0
     _osteoporosis_run(0.8, 10.0 / _DAYS_PER_YEAR)   # warm-up: compile every kernel outside the timed runs
-    rows, costs = [], {}
+    rows, costs, steps = [], {}, {}
     for s in spacings:
-        n = bundled_section("young", spacing_mm=s).nodes()[0].size
-        years = years_08 * n08 / n
-        r = _osteoporosis_run(s, years)
+        reps = [_osteoporosis_run(s, years) for _ in range(1 if quick or s <= 0.2 else 3)]
+        r = min(reps, key=lambda x: x["wall_s"])
         per = r["wall_s"] / (r["n_rve"] * years)
         costs[s] = per
-        rows.append(_row(env, commit, "grid", f"osteoporosis {years:.4g} y at {s:g} mm (equal RVE-years)",
+        steps[s] = r["rve_steps"] / (r["n_rve"] * years)
+        rows.append(_row(env, commit, "grid", f"osteoporosis {years:g} y at {s:g} mm",
                          n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
                          compile_s=0.0, run_s=r["wall_s"], metric="cost per RVE-year", value=per * 1e6, unit="us",
-                         note=f"{years:.4g} simulated years ({years_08:g} y x n(0.8 mm)/n) so every grid does "
-                              f"{years_08 * n08:.0f} RVE-years; setup {r['setup_s']:.2f} s included; warm",
+                         note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
+                              f"setup {r['setup_s']:.2f} s included; warm, best of {len(reps)}; loss "
+                              f"{100 * r['loss']:.4f} %",
                          years=years, loss=r["loss"], active_fraction=r["active_fraction"],
-                         ns_per_rve_substep=r["wall_s"] / (r["n_rve"] * r["n_substeps"]) * 1e9))
+                         steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps],
+                         ns_per_rve_step=r["wall_s"] / max(r["rve_steps"], 1) * 1e9))
     vals = list(costs.values())
     spread = (max(vals) - min(vals)) / min(vals)
-    return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread}
+    sv = list(steps.values())
+    return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread,
+                  "steps_per_rve_year": {str(k): v for k, v in steps.items()},
+                  "steps_spread": (max(sv) - min(sv)) / min(sv)}
 
 
 # ================================================================================================ calibration
@@ -327,19 +340,42 @@ def _time_kernel(state0, prm, nsteps, dt=0.25, repeats=3):
     return times, y
 
 
+def _time_adaptive(state0, prm, span, rtol=1e-6, repeats=3):
+    from taichi_bone.kernels import cells as K
+
+    from .integrators import ATOL_REL, MAX_ADAPTIVE_STEPS
+    n = state0.shape[0]
+    mu = np.zeros(n)
+    mem = np.zeros(n, dtype=np.int32)
+    flags = np.zeros(n, dtype=np.int32)
+    steps = np.zeros((n, 2), dtype=np.int32)
+    times = []
+    for _ in range(repeats):
+        y = state0.copy()
+        _sync()
+        t0 = time.perf_counter()
+        K.advance_adaptive(y, mu, mem, prm, float(span), 0.25, rtol, ATOL_REL, MAX_ADAPTIVE_STEPS, flags, steps)
+        _sync()
+        times.append(time.perf_counter() - t0)
+    if np.any(flags):
+        raise RuntimeError("the benchmark launch of the adaptive kernel flagged a failed step")
+    return times, int(steps.sum())
+
+
 def bench_kernel(env, commit, quick: bool) -> tuple[list, dict]:
-    """The integrator kernel alone (mprk22, dt 0.25 d): RVE-substeps per second for 1e3 ... 1e6 RVEs."""
+    """The integrator kernels alone: mprk22 (dt 0.25 d) RVE-substeps per second and ros4 (rtol 1e-6, the
+    default) RVE-steps per second, for 1e3 ... 1e6 RVEs."""
     sizes = (1000, 10000) if quick else (1000, 10000, 100000, 1000000)
     work = 2e5 if quick else 2e7                  # RVE-substeps per timed launch
     if env["arch"] == "cuda":
         work *= 20
     repeats = 1 if quick else 3
-    # compile time of this process's kernel: first launch minus steady launch of a tiny problem
-    rows, out = [], {}
+    rows, out, out_ros = [], {}, {}
     for n in sizes:
         state, prm = _kernel_inputs(n)
         nsteps = max(2, round(work / n))
         first, _ = _time_kernel(state, prm, nsteps, repeats=1)
+        _time_kernel(state, prm, nsteps, repeats=2)       # warm-up (the first launches after a compile are slow)
         times, _ = _time_kernel(state, prm, nsteps, repeats=repeats)
         t = _median(times)
         rate = n * nsteps / t
@@ -348,8 +384,24 @@ def bench_kernel(env, commit, quick: bool) -> tuple[list, dict]:
                          n_rve=n, spacing_mm=None, dt_day=0.25, n_substeps=nsteps, compile_s=0.0, run_s=t,
                          metric="RVE-substeps/s", value=rate, unit="1/s",
                          note=f"median of {repeats}; {1e9 / rate:.1f} ns per RVE-substep; fbm in (0.05, 0.95)",
-                         ns_per_rve_substep=1e9 / rate, times_s=times, first_launch_s=first[0]))
-    return rows, {"rve_substeps_per_s": {str(k): v for k, v in out.items()}}
+                         ns_per_rve_substep=1e9 / rate, times_s=times, first_launch_s=first[0], scheme="mprk22"))
+    span = 30.0 if not quick else 10.0       # the first month of osteoporotic PTH: ~20 steps per RVE
+    for n in sizes:
+        state, prm = _kernel_inputs(n)
+        reps = repeats if n * span <= 3e6 else 1
+        _time_adaptive(state[: min(n, 20000)], prm, span, repeats=3)   # warm-up
+        times, nstep = _time_adaptive(state, prm, span, repeats=reps)
+        t = _median(times)
+        rate = nstep / t
+        out_ros[n] = rate
+        rows.append(_row(env, commit, "kernel", f"advance_adaptive ros4 rtol 1e-6, {n:.0e} RVEs x {span:g} d",
+                         n_rve=n, spacing_mm=None, dt_day=None, n_substeps=round(nstep / n), compile_s=0.0, run_s=t,
+                         metric="RVE-steps/s", value=rate, unit="1/s",
+                         note=f"median of {reps}; {1e9 / rate:.1f} ns per RVE-step (accepted + rejected), "
+                              f"{nstep / n:.1f} steps per RVE; fbm in (0.05, 0.95)",
+                         ns_per_rve_step=1e9 / rate, times_s=times, scheme="ros4", rve_steps=nstep))
+    return rows, {"rve_substeps_per_s": {str(k): v for k, v in out.items()},
+                  "ros4_rve_steps_per_s": {str(k): v for k, v in out_ros.items()}}
 
 
 # ================================================================================================ baselines
@@ -363,7 +415,8 @@ def _baseline_work(quick: bool):
     prm = C.pack_parameters(p, PTH_pM=p.hormones.PTH_osteoporosis_pM)
     span = 30.0 if quick else _DAYS_PER_YEAR
     # SciPy / reference subset: RVEs spread over the remodelling range, outside the paper preset's
-    # instability band (fbm > 0.985, MODEL_SPEC §11) where the unclipped reference and the clipped kernel differ.
+    # instability band (fbm > 0.9807, cells.unstable_bands) where the unclipped reference and the clipped kernels
+    # legitimately differ.
     ok = np.flatnonzero((fbm > 0.01) & (fbm < 0.98))
     m = 2 if quick else 8
     subset = ok[np.argsort(fbm[ok])][np.linspace(0, ok.size - 1, m).astype(int)]
@@ -392,15 +445,23 @@ def _scipy_loop(y0s, prm, span, method, rtol, atol_factor=1e-2):
     return np.array(out), nfev
 
 
-#: Kernel configurations of the equal-accuracy comparison: (scheme, dt [day], validity). The first is the
-#: default (the existing ``kernel_error`` / ``equal_accuracy`` summary refers to it).
+#: Kernel configurations of the equal-accuracy comparison: (scheme, dt [day], rtol, validity). The first is the
+#: default (the ``kernel_error`` / ``equal_accuracy`` summary refers to it); for ros4 dt is the first trial step.
 KERNEL_CONFIGS = (
-    ("mprk22", 0.25, "default; positivity-preserving, valid for both presets (paper, consistent)"),
-    ("rk4", 1.0, "explicit, no positivity guarantee; valid for the paper preset's mild stiffness only (consistent "
-                 "preset, disuse: 22 % error at dt = 1 d; unstable at dt = 2 d)"),
-    ("rk4", 0.5, "explicit, no positivity guarantee; paper preset (consistent preset, disuse: 5e-5 error at "
-                 "dt = 0.5 d)"),
+    ("ros4", 0.25, 1e-6, "default; adaptive L-stable Rosenbrock with error control, valid for both presets "
+                         "(consistent preset disuse: 3e-8 at rtol 1e-6, taichi-bone verify)"),
+    ("ros4", 0.25, 1e-8, "the default scheme at a tight tolerance"),
+    ("mprk22", 0.25, None, "fixed substep, positivity-preserving, valid for both presets"),
+    ("rk4", 1.0, None, "explicit, no positivity guarantee; valid for the paper preset's mild stiffness only "
+                       "(consistent preset, disuse: 22 % error at dt = 1 d; unstable at dt = 2 d)"),
+    ("rk4", 0.5, None, "explicit, no positivity guarantee; paper preset (consistent preset, disuse: 5e-5 error at "
+                       "dt = 0.5 d)"),
 )
+
+
+def _config_name(scheme: str, dt: float, rtol: float | None) -> str:
+    return f"{scheme} rtol={rtol:g}" if rtol is not None else f"{scheme} dt={dt:g} d"
+
 
 #: SciPy per-RVE settings (method, rtol, atol factor: atol = rtol·factor·|y0|). The first eight are the
 #: original rows; the tight ones (rtol ≤ 1e-5, half-decade steps, two atol scalings) give the cheapest SciPy
@@ -411,7 +472,7 @@ SCIPY_SETTINGS = (
     ("Radau", 1e-5, 1e-2), ("Radau", 3e-6, 1e-2), ("Radau", 3e-7, 1e-2), ("Radau", 1e-7, 1e-2),
     ("Radau", 1e-8, 1e-2), ("Radau", 1e-5, 1.0), ("Radau", 1e-6, 1.0), ("Radau", 1e-7, 1.0),
     ("LSODA", 1e-5, 1e-2), ("LSODA", 3e-7, 1e-2), ("LSODA", 1e-7, 1e-2), ("LSODA", 1e-8, 1e-2),
-    ("LSODA", 1e-6, 1.0), ("LSODA", 1e-7, 1.0),
+    ("LSODA", 1e-6, 1.0), ("LSODA", 1e-7, 1.0), ("Radau", 1e-9, 1e-2), ("LSODA", 1e-9, 1e-2),
 )
 SCIPY_SETTINGS_QUICK = (("RK45", 1e-3, 1e-2), ("Radau", 1e-3, 1e-2), ("Radau", 1e-6, 1e-2))
 
@@ -422,8 +483,11 @@ def _scipy_case(method: str, rtol: float, atol_factor: float) -> str:
 
 
 def _time_integrator(integ, y0, span, dt, repeats):
-    """Warm-up launch, then the median wall of ``repeats`` launches over the whole work; the last result."""
+    """Warm-up launches, then the median wall of ``repeats`` launches over the whole work; the last result.
+    (The first launches after a compile or an idle spell run slower on these VMs: docs/benchmarks.md.)"""
     integ.advance(y0[:4], 0.0, 0, 1.0, dt)
+    for _ in range(2):
+        integ.advance(y0, 0.0, 0, span, dt)
     times = []
     for _ in range(repeats):
         _sync()
@@ -438,68 +502,73 @@ def _equal_accuracy(kern: dict, sp: list) -> dict:
     """The cheapest SciPy setting with error ≤ the kernel's (or, if none, the most accurate: a lower bound)."""
     good = [s for s in sp if s["error"] <= kern["error"]]
     best = min(good, key=lambda s: s["t_scaled_s"]) if good else min(sp, key=lambda s: s["error"])
-    return {"scheme": kern["scheme"], "dt_day": kern["dt_day"], "kernel_s": kern["kernel_s"],
+    return {"scheme": kern["scheme"], "dt_day": kern["dt_day"], "kernel_rtol": kern.get("rtol"),
+            "name": kern.get("name", kern["scheme"]), "kernel_s": kern["kernel_s"],
             "kernel_error": kern["error"], "validity": kern["validity"], "method": best["method"],
             "rtol": best["rtol"], "atol_factor": best["atol_factor"], "error": best["error"],
             "scipy_s": best["t_scaled_s"], "ratio": best["t_scaled_s"] / kern["kernel_s"], "matched": bool(good)}
 
 
 def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) -> tuple[list, dict]:
-    """Kernel (mprk22 and rk4 configurations) vs NumPy twin vs SciPy per-RVE loop on the same work, errors vs a
-    tight Radau reference, and the speed ratio at equal accuracy for each kernel configuration."""
+    """Kernel (the configurations of :data:`KERNEL_CONFIGS`) vs NumPy twins vs SciPy per-RVE loops on the same
+    work, errors vs a tight Radau reference, and the speed ratio at equal accuracy for each kernel configuration."""
     from . import reference
     from .integrators import CellIntegrator, advance_numpy, substeps_for
     _, y0, prm, span, subset = _baseline_work(quick)
     n = y0.shape[0]
-    dt = 0.25
-    nsteps = substeps_for(span, dt)[0]
     rve_years = n * span / _DAYS_PER_YEAR
-    repeats = 1 if quick else 3
+    repeats = 1 if quick else 5
     rows, out = [], {}
     # the tight reference on the subset
     t0 = time.perf_counter()
     ref = np.array([reference.reference_final(y0[i], prm, span, rtol=_REF_RTOL) for i in subset])
     t_ref = (time.perf_counter() - t0) / subset.size
-    # kernel: the whole work, the default scheme first
-    integ = CellIntegrator(prm[None, :])
-    t_kernel, yk = _time_integrator(integ, y0, span, dt, repeats)
-    err_kernel = _rel_err(yk[subset], y0[subset], ref)
-    err_k_half = _rel_err(integ.advance(y0[subset], 0.0, 0, span, dt / 2), y0[subset], ref)
-    # NumPy twin: the whole work in the full run, a tenth of the substeps (scaled) in quick mode
-    span_np = span if not quick else span / 10
-    t0 = time.perf_counter()
-    yn = advance_numpy(y0, 0.0, 0, prm[None, :], span_np, dt)
-    t_numpy = (time.perf_counter() - t0) * span / span_np
-    err_numpy = _rel_err(yn[subset], y0[subset], ref) if span_np == span else None
-    base = {"n_rve": n, "spacing_mm": 0.8, "dt_day": dt, "n_substeps": nsteps, "compile_s": 0.0}
-    rows.append(_row(env, commit, "baselines", f"Taichi kernel mprk22 dt={dt:g} d (all {n} RVEs, {span:g} d)",
-                     run_s=t_kernel, metric="cost per RVE-year", value=t_kernel / rve_years * 1e6, unit="us",
-                     note=f"rel. error {err_kernel:.2e} (dt/2: {err_k_half:.2e}) vs Radau rtol {_REF_RTOL:g}",
-                     error=err_kernel, error_half_dt=err_k_half, scheme="mprk22", **base))
-    kernels = [{"scheme": "mprk22", "dt_day": dt, "kernel_s": t_kernel, "error": err_kernel,
-                "n_substeps": nsteps, "validity": KERNEL_CONFIGS[0][2]}]
-    for scheme, dt_k, validity in KERNEL_CONFIGS[1:]:
-        t_k, y_k = _time_integrator(CellIntegrator(prm[None, :], scheme), y0, span, dt_k, repeats)
+    kernels = []
+    for scheme, dt_k, rtol_k, validity in KERNEL_CONFIGS:
+        integ = CellIntegrator(prm[None, :], scheme, **({"rtol": rtol_k} if rtol_k is not None else {}))
+        t_k, y_k = _time_integrator(integ, y0, span, dt_k, repeats)
         err_k = _rel_err(y_k[subset], y0[subset], ref)
-        ns_k = substeps_for(span, dt_k)[0]
-        kernels.append({"scheme": scheme, "dt_day": dt_k, "kernel_s": t_k, "error": err_k, "n_substeps": ns_k,
-                        "validity": validity})
-        rows.append(_row(env, commit, "baselines", f"Taichi kernel {scheme} dt={dt_k:g} d (all {n} RVEs, {span:g} d)",
+        if integ.adaptive:
+            ns_k = float(integ.last_steps[:, 0].mean())
+            steps_note = (f"{ns_k:.1f} accepted steps per RVE on average (max {int(integ.last_steps[:, 0].max())}), "
+                          f"{integ.last_steps[:, 1].mean():.2f} rejected")
+        else:
+            ns_k = float(substeps_for(span, dt_k)[0])
+            steps_note = f"{ns_k:.0f} substeps"
+        name = _config_name(scheme, dt_k, rtol_k)
+        kernels.append({"scheme": scheme, "dt_day": dt_k, "rtol": rtol_k, "name": name, "kernel_s": t_k,
+                        "error": err_k, "n_substeps": ns_k, "validity": validity})
+        t_default = kernels[0]["kernel_s"]
+        rows.append(_row(env, commit, "baselines", f"Taichi kernel {name} (all {n} RVEs, {span:g} d)",
                          run_s=t_k, metric="cost per RVE-year", value=t_k / rve_years * 1e6, unit="us",
-                         note=f"rel. error {err_k:.2e} vs Radau rtol {_REF_RTOL:g}; {t_k / t_kernel:.2f}x the "
-                              f"mprk22 dt={dt:g} d time; {validity}",
-                         error=err_k, scheme=scheme, validity=validity,
-                         **{**base, "dt_day": dt_k, "n_substeps": ns_k}))
-    rows.append(_row(env, commit, "baselines", f"NumPy advance_numpy mprk22 dt={dt:g} d (vectorised over RVEs)",
-                     run_s=t_numpy, metric="cost per RVE-year", value=t_numpy / rve_years * 1e6, unit="us",
-                     note=(f"same scheme, rel. error {err_numpy:.2e}; {t_numpy / t_kernel:.1f}x the kernel"
-                           if span_np == span else f"ran {span_np:g} d, scaled x{span / span_np:g}; "
-                                                   f"{t_numpy / t_kernel:.1f}x the kernel"),
-                     error=err_numpy, ratio_vs_kernel=t_numpy / t_kernel, **base))
+                         note=f"rel. error {err_k:.2e} vs Radau rtol {_REF_RTOL:g}; {steps_note}; "
+                              f"{t_k / t_default:.2f}x the default's time; {validity}",
+                         error=err_k, scheme=scheme, rtol=rtol_k, validity=validity, n_rve=n, spacing_mm=0.8,
+                         dt_day=dt_k, n_substeps=round(ns_k), compile_s=0.0))
+    t_kernel, err_kernel = kernels[0]["kernel_s"], kernels[0]["error"]
+    base = {"n_rve": n, "spacing_mm": 0.8, "dt_day": 0.25, "n_substeps": None, "compile_s": 0.0}
+    # NumPy twins of the same schemes: ros4 (the default) on the whole work; mprk22 on the whole work in the
+    # full run, a tenth of the span (scaled) in quick mode
+    numpy_rows = {}
+    for scheme in ("ros4", "mprk22"):
+        span_np = span if (not quick or scheme == "ros4") else span / 10
+        t0 = time.perf_counter()
+        yn = advance_numpy(y0, 0.0, 0, prm[None, :], span_np, 0.25, scheme)
+        t_np = (time.perf_counter() - t0) * span / span_np
+        err_np = _rel_err(yn[subset], y0[subset], ref) if span_np == span else None
+        k_same = next(k for k in kernels if k["scheme"] == scheme)
+        numpy_rows[scheme] = {"s": t_np, "error": err_np, "ratio_vs_kernel": t_np / k_same["kernel_s"]}
+        rows.append(_row(env, commit, "baselines", f"NumPy advance_numpy {k_same['name']} (vectorised over RVEs)",
+                         run_s=t_np, metric="cost per RVE-year", value=t_np / rve_years * 1e6, unit="us",
+                         note=(f"same scheme, rel. error {err_np:.2e}; " if err_np is not None else
+                               f"ran {span_np:g} d, scaled x{span / span_np:g}; ")
+                              + f"{t_np / k_same['kernel_s']:.1f}x the kernel ({k_same['name']})",
+                         error=err_np, ratio_vs_kernel=t_np / k_same["kernel_s"], scheme=scheme, **base))
+    t_numpy = numpy_rows["ros4"]["s"]
     sp = []
     for method, rtol, af in (SCIPY_SETTINGS_QUICK if quick else SCIPY_SETTINGS):
         times = []
-        for _ in range(repeats):
+        for _ in range(min(repeats, 3)):
             t0 = time.perf_counter()
             ys, nfev = _scipy_loop(y0[subset], prm, span, method, rtol, af)
             times.append((time.perf_counter() - t0) / subset.size)
@@ -510,9 +579,9 @@ def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) 
                    "t_scaled_s": t_scaled, "ratio_vs_kernel": t_scaled / t_kernel, "nfev_per_rve": nfev / subset.size})
         rows.append(_row(env, commit, "baselines", _scipy_case(method, rtol, af),
                          run_s=t_scaled, metric="cost per RVE-year", value=t_scaled / rve_years * 1e6, unit="us",
-                         note=f"ran {subset.size} RVEs (median of {repeats}), scaled x{n / subset.size:.1f}; "
+                         note=f"ran {subset.size} RVEs (median of {min(repeats, 3)}), scaled x{n / subset.size:.1f}; "
                               f"rel. error {err:.2e}; {nfev / subset.size:.0f} RHS evaluations per RVE; "
-                              f"{t_scaled / t_kernel:.0f}x the mprk22 kernel",
+                              f"{t_scaled / t_kernel:.0f}x the default kernel",
                          error=err, ratio_vs_kernel=t_scaled / t_kernel, nfev_per_rve=nfev / subset.size,
                          atol_factor=af, **{**base, "dt_day": None, "n_substeps": None}))
     # equal accuracy: for each kernel configuration, the cheapest SciPy setting at least as accurate
@@ -521,17 +590,18 @@ def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) 
         sc = _scipy_case(e["method"], e["rtol"], e["atol_factor"]).replace("SciPy solve_ivp ", "").replace(
             ", per-RVE loop", "")
         rows.append(_row(env, commit, "baselines",
-                         f"equal accuracy: kernel {e['scheme']} dt={e['dt_day']:g} d vs cheapest SciPy with "
+                         f"equal accuracy: kernel {k['name']} vs cheapest SciPy with "
                          f"error <= kernel's", run_s=e["kernel_s"], metric="SciPy time / kernel time",
                          value=e["ratio"], unit="x",
                          note=(f"{sc}: error {e['error']:.2e} {'<=' if e['matched'] else '>'} kernel "
                                f"{e['kernel_error']:.2e}; {e['scipy_s']:.3g} s vs {e['kernel_s']:.3g} s"
                                + ("" if e["matched"] else " (no SciPy setting as accurate: ratio is a lower bound)")
                                + f"; {e['validity']}"),
-                         matched=e["matched"], **{**base, "dt_day": e["dt_day"], "n_substeps": k["n_substeps"]}))
+                         matched=e["matched"], **{**base, "dt_day": e["dt_day"], "n_substeps": round(k["n_substeps"])}))
     ea0 = eq[0]
     out.update({"span_days": span, "n_rve": n, "subset": int(subset.size), "kernel_s": t_kernel,
-                "kernel_error": err_kernel, "numpy_s": t_numpy, "numpy_ratio": t_numpy / t_kernel, "scipy": sp,
+                "kernel_error": err_kernel, "numpy_s": t_numpy, "numpy_ratio": t_numpy / t_kernel,
+                "numpy": numpy_rows, "scipy": sp,
                 "kernels": kernels,
                 "equal_accuracy": {"method": ea0["method"], "rtol": ea0["rtol"], "atol_factor": ea0["atol_factor"],
                                    "error": ea0["error"], "ratio": ea0["ratio"], "matched": ea0["matched"]},
@@ -656,25 +726,27 @@ def bench_peak(env, commit, quick: bool, kernel_ns: float | None) -> tuple[list,
                          spacing_mm=None, dt_day=None, n_substeps=iters // 4, compile_s=0.0, run_s=t,
                          metric=f"ns per {name}", value=ns, unit="ns",
                          note=f"{ns / ns_flop:.1f} add-equivalents; includes one add/neg per op"))
-    flops = sum(FLOPS_PER_SUBSTEP.values())
-    predicted = sum(FLOPS_PER_SUBSTEP[k] * per_op[k] for k in FLOPS_PER_SUBSTEP)
-    weighted = sum(FLOPS_PER_SUBSTEP[k] * per_op[k] / ns_flop for k in FLOPS_PER_SUBSTEP)
     out.update({"matmul_gflops": gflops_mm, "taichi_scalar_gflops": gflops_ti, "ns_per_op": per_op,
-                "flops_per_substep": dict(FLOPS_PER_SUBSTEP), "flops_total": flops,
-                "weighted_add_equivalents": weighted, "predicted_ns_per_rve_substep": predicted})
-    if kernel_ns is not None:
-        achieved = flops / kernel_ns
-        out.update({"kernel_ns_per_rve_substep": kernel_ns, "kernel_gflops": achieved,
-                    "fraction_of_matmul_peak": achieved / gflops_mm,
-                    "fraction_of_scalar_peak": achieved / gflops_ti,
-                    "factor_vs_throughput_bound": kernel_ns / predicted})
-        rows.append(_row(env, commit, "peak", "cell kernel vs the throughput bound (weighted op count)", n_rve=None,
-                         spacing_mm=None, dt_day=0.25, n_substeps=None, compile_s=0.0, run_s=kernel_ns * 1e-9,
-                         metric="measured / bound", value=kernel_ns / predicted, unit="x",
-                         note=f"{flops} ops/substep ({weighted:.0f} add-equivalents): bound {predicted:.1f} ns, "
-                              f"measured {kernel_ns:.1f} ns; {achieved:.2f} GFLOP/s = "
-                              f"{100 * achieved / gflops_mm:.1f} % of matmul, {100 * achieved / gflops_ti:.0f} % "
-                              "of scalar peak"))
+                "flops_per_substep": dict(FLOPS_PER_SUBSTEP), "flops_per_ros4_step": dict(FLOPS_PER_ROS4_STEP),
+                "kernels": {}})
+    for scheme, counts, unit in (("ros4", FLOPS_PER_ROS4_STEP, "RVE-step"), ("mprk22", FLOPS_PER_SUBSTEP, "RVE-substep")):
+        flops = sum(counts.values())
+        predicted = sum(counts[k] * per_op[k] for k in counts)
+        weighted = sum(counts[k] * per_op[k] / ns_flop for k in counts)
+        info = {"flops": flops, "weighted_add_equivalents": weighted, "predicted_ns": predicted, "unit": unit}
+        measured = (kernel_ns or {}).get(scheme)
+        if measured is not None:
+            achieved = flops / measured
+            info.update({"measured_ns": measured, "gflops": achieved, "fraction_of_matmul_peak": achieved / gflops_mm,
+                         "fraction_of_scalar_peak": achieved / gflops_ti, "factor_vs_throughput_bound": measured / predicted})
+            rows.append(_row(env, commit, "peak", f"{scheme} kernel vs the throughput bound (weighted op count)",
+                             n_rve=None, spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0,
+                             run_s=measured * 1e-9, metric="measured / bound", value=measured / predicted, unit="x",
+                             note=f"{flops} ops per {unit} ({weighted:.0f} add-equivalents): bound {predicted:.1f} ns, "
+                                  f"measured {measured:.1f} ns at 1e6 RVEs; {achieved:.2f} GFLOP/s = "
+                                  f"{100 * achieved / gflops_mm:.1f} % of matmul, {100 * achieved / gflops_ti:.0f} % "
+                                  "of scalar peak"))
+        out["kernels"][scheme] = info
     return rows, out
 
 
@@ -700,28 +772,30 @@ def _targets(summary: dict, quick: bool) -> list:
                   "applies": not quick})
     b = summary.get("baselines")
     if b is not None:
-        ea = b["equal_accuracy"]
-        t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy",
-                  "value": ea["ratio"], "unit": "x", "met": bool(ea["ratio"] >= 1000 and ea["matched"]),
-                  "applies": not quick,
-                  "detail": f"default mprk22 dt 0.25 d, valid for both presets: {ea['method']} rtol {ea['rtol']:g} "
-                            f"(error {ea['error']:.2e} vs kernel {b['kernel_error']:.2e})"})
-        alt = [e for e in b.get("equal_accuracy_by_kernel", [])[1:] if e["matched"]]
-        if alt:
-            best = max(alt, key=lambda e: e["ratio"])
-            t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy, high-accuracy "
-                                "kernel configuration (rk4; paper preset)",
-                      "value": best["ratio"], "unit": "x", "met": bool(best["ratio"] >= 1000),
-                      "applies": not quick,
-                      "detail": "; ".join(f"{e['scheme']} dt {e['dt_day']:g} d (error {e['kernel_error']:.2e}): "
-                                          f"{e['ratio']:.0f}x vs {e['method']} rtol {e['rtol']:g}"
-                                          + ("" if e["atol_factor"] == 1e-2 else f" atol x{e['atol_factor']:g}")
-                                          + f" (error {e['error']:.2e})" for e in alt)
-                                + f"; best {best['scheme']} dt {best['dt_day']:g} d: {best['validity']}"})
+        eqs = b.get("equal_accuracy_by_kernel", [])
+
+        def desc(e):
+            return (f"{e['name']} (error {e['kernel_error']:.2e}): {e['ratio']:.0f}x vs {e['method']} rtol "
+                    f"{e['rtol']:g}" + ("" if e["atol_factor"] == 1e-2 else f" atol x{e['atol_factor']:g}")
+                    + f" (error {e['error']:.2e})" + ("" if e["matched"] else ", no SciPy setting as accurate"))
+        if eqs:
+            ea = eqs[0]
+            t.append({"target": ">= 1000x faster than the SciPy per-RVE loop at equal accuracy (default kernel)",
+                      "value": ea["ratio"], "unit": "x", "met": bool(ea["ratio"] >= 1000 and ea["matched"]),
+                      "applies": not quick, "detail": f"{desc(ea)}; {ea['validity']}"})
+            if len(eqs) > 1:
+                t.append({"target": "the same for the other kernel configurations (for reference)",
+                          "value": max(e["ratio"] for e in eqs[1:]), "unit": "x (best)",
+                          "met": bool(all(e["ratio"] >= 1000 and e["matched"] for e in eqs[1:])),
+                          "applies": not quick, "detail": "; ".join(desc(e) for e in eqs[1:])})
     g = summary.get("grid")
     if g is not None:
         t.append({"target": "cost per RVE-year flat within 20 % from 0.8 to 0.1 mm", "value": 100 * g["spread"],
-                  "unit": "%", "met": bool(g["spread"] <= 0.2), "applies": not quick})
+                  "unit": "%", "met": bool(g["spread"] <= 0.2), "applies": not quick,
+                  "detail": "us per RVE-year " + " / ".join(f"{v:.2f}" for v in g["cost_us_per_rve_year"].values())
+                            + "; integration steps per RVE-year " + " / ".join(
+                                f"{v:.2f}" for v in g["steps_per_rve_year"].values())
+                            + f" (spread {100 * g['steps_spread']:.1f} %)"})
     c = summary.get("calibration")
     if c is not None:
         best = min(c["batched"]["wall_s"], c["sequential"]["wall_s"])
@@ -766,7 +840,8 @@ def run_all(quick: bool = False, out: Path | str = Path("results/bench"), includ
     if "kernel" in groups:
         r, summary["kernel"] = bench_kernel(env, commit, quick)
         rows += r
-        kernel_ns = r[-1]["extra"]["ns_per_rve_substep"]
+        last = {row["extra"]["scheme"]: row["extra"] for row in r}      # the largest size of each kernel
+        kernel_ns = {"mprk22": last["mprk22"]["ns_per_rve_substep"], "ros4": last["ros4"]["ns_per_rve_step"]}
     if "baselines" in groups:
         r, summary["baselines"] = bench_baselines(env, commit, quick)
         rows += r
@@ -827,15 +902,15 @@ def format_report(report: dict) -> str:
     pk = report["summary"].get("peak")
     if pk:
         lines += ["", "hardware limit:",
-                  (f"  ops per RVE-substep (mprk22): {pk['flops_per_substep']} = {pk['flops_total']} "
-                   f"({pk['weighted_add_equivalents']:.0f} add-equivalents at the measured throughputs)"),
-                  (f"  throughput bound {pk['predicted_ns_per_rve_substep']:.1f} ns per RVE-substep; "
-                   f"matmul peak {pk['matmul_gflops']:.1f} GFLOP/s, Taichi scalar peak "
+                  (f"  matmul peak {pk['matmul_gflops']:.1f} GFLOP/s, Taichi scalar peak "
                    f"{pk['taichi_scalar_gflops']:.2f} GFLOP/s")]
-        if "kernel_ns_per_rve_substep" in pk:
-            lines.append(f"  kernel {pk['kernel_ns_per_rve_substep']:.1f} ns per RVE-substep = "
-                         f"{pk['factor_vs_throughput_bound']:.2f}x the bound, {pk['kernel_gflops']:.2f} GFLOP/s "
-                         f"({100 * pk['fraction_of_matmul_peak']:.1f} % of matmul peak)")
+        for scheme, k in pk.get("kernels", {}).items():
+            counts = pk["flops_per_ros4_step" if scheme == "ros4" else "flops_per_substep"]
+            lines.append(f"  {scheme}: ops per {k['unit']} {counts} = {k['flops']} ({k['weighted_add_equivalents']:.0f} "
+                         f"add-equivalents), throughput bound {k['predicted_ns']:.1f} ns"
+                         + (f"; measured {k['measured_ns']:.1f} ns = {k['factor_vs_throughput_bound']:.2f}x the bound, "
+                            f"{k['gflops']:.2f} GFLOP/s ({100 * k['fraction_of_matmul_peak']:.1f} % of matmul peak)"
+                            if "measured_ns" in k else ""))
     return "\n".join(lines)
 
 

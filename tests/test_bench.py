@@ -54,15 +54,17 @@ def test_quick_report_contents(quick_report):
     assert abs(c["batched"]["achieved"] - 0.01) < 1e-3
     # kernel sizes and baseline errors
     assert set(s["kernel"]["rve_substeps_per_s"]) == {"1000", "10000"}
+    assert set(s["kernel"]["ros4_rve_steps_per_s"]) == {"1000", "10000"}
     b = s["baselines"]
-    assert 0 < b["kernel_error"] < 0.05
+    assert 0 < b["kernel_error"] < 1e-4          # the default ros4 at rtol 1e-6
     assert b["equal_accuracy"]["ratio"] > 0
-    # equal accuracy for every kernel configuration; rk4 is more accurate than mprk22 and converges with dt
+    # equal accuracy for every kernel configuration; the error follows rtol, rk4 converges with dt
     eq = b["equal_accuracy_by_kernel"]
-    assert [(e["scheme"], e["dt_day"]) for e in eq] == [(c[0], c[1]) for c in bench.KERNEL_CONFIGS]
+    assert [(e["scheme"], e["dt_day"], e["kernel_rtol"]) for e in eq] == [c[:3] for c in bench.KERNEL_CONFIGS]
     assert eq[0]["ratio"] == b["equal_accuracy"]["ratio"] and eq[0]["kernel_error"] == b["kernel_error"]
-    by = {(e["scheme"], e["dt_day"]): e for e in eq}
-    assert by[("rk4", 0.5)]["kernel_error"] < by[("rk4", 1.0)]["kernel_error"] < b["kernel_error"]
+    by = {e["name"]: e for e in eq}
+    assert by["rk4 dt=0.5 d"]["kernel_error"] < by["rk4 dt=1 d"]["kernel_error"] < by["mprk22 dt=0.25 d"]["kernel_error"]
+    assert by["ros4 rtol=1e-08"]["kernel_error"] < by["ros4 rtol=1e-06"]["kernel_error"] < by["mprk22 dt=0.25 d"]["kernel_error"]
     for e in eq:
         assert e["ratio"] > 0 and e["kernel_s"] > 0 and e["validity"]
         if e["matched"]:
@@ -71,15 +73,20 @@ def test_quick_report_contents(quick_report):
             assert all(s["error"] > e["kernel_error"] for s in cheaper)
         else:
             assert all(s["error"] > e["kernel_error"] for s in b["scipy"])
+    # the NumPy twins of the same schemes agree with the kernel's accuracy
+    assert b["numpy"]["ros4"]["error"] == pytest.approx(b["kernel_error"], rel=1e-3, abs=1e-9)
     cases = {r["case"] for r in report["rows"] if r["group"] == "baselines"}
-    assert {"Taichi kernel rk4 dt=1 d (all 877 RVEs, 30 d)", "Taichi kernel rk4 dt=0.5 d (all 877 RVEs, 30 d)",
+    assert {"Taichi kernel rk4 dt=1 d (all 877 RVEs, 30 d)", "Taichi kernel ros4 rtol=1e-06 (all 877 RVEs, 30 d)",
+            "NumPy advance_numpy ros4 rtol=1e-06 (vectorised over RVEs)",
             "SciPy solve_ivp Radau rtol=1e-06, per-RVE loop"} <= cases
     assert sum(c.startswith("equal accuracy: kernel ") for c in cases) == len(bench.KERNEL_CONFIGS)
     pk = s["peak"]
-    assert pk["flops_total"] == sum(bench.FLOPS_PER_SUBSTEP.values())
-    assert pk["predicted_ns_per_rve_substep"] > 0 and pk["kernel_ns_per_rve_substep"] > 0
-    n_targets = 5 if any(e["matched"] for e in eq[1:]) else 4
-    assert len(report["targets"]) == n_targets and all(not t["applies"] for t in report["targets"])
+    for scheme, counts in (("ros4", bench.FLOPS_PER_ROS4_STEP), ("mprk22", bench.FLOPS_PER_SUBSTEP)):
+        k = pk["kernels"][scheme]
+        assert k["flops"] == sum(counts.values()) and k["predicted_ns"] > 0 and k["measured_ns"] > 0
+    g = s["grid"]
+    assert set(g["steps_per_rve_year"]) == {"0.8", "0.4"} and all(v > 0 for v in g["steps_per_rve_year"].values())
+    assert len(report["targets"]) == 5 and all(not t["applies"] for t in report["targets"])
 
 
 def test_format_report_prints_table(quick_report):
