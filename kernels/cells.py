@@ -423,16 +423,16 @@ def lu5(G):
         p = k
         best = ti.abs(A[k, k])
         for r in ti.static(range(k + 1, 5)):
-            if ti.abs(A[r, k]) > best:
-                best = ti.abs(A[r, k])
-                p = r
+            bigger = ti.abs(A[r, k]) > best
+            best = ti.select(bigger, ti.abs(A[r, k]), best)
+            p = ti.select(bigger, r, p)
         piv[k] = p
-        for r in ti.static(range(k + 1, 5)):
-            if p == r:
-                for j in ti.static(range(5)):
-                    tmp = A[k, j]
-                    A[k, j] = A[r, j]
-                    A[r, j] = tmp
+        for r in ti.static(range(k + 1, 5)):          # swap rows k and p with selects (no branches to compile)
+            sw = p == r
+            for j in ti.static(range(5)):
+                a_k = A[k, j]
+                A[k, j] = ti.select(sw, A[r, j], a_k)
+                A[r, j] = ti.select(sw, a_k, A[r, j])
         idiag[k] = 1.0 / A[k, k]
         for r in ti.static(range(k + 1, 5)):
             m = A[r, k] * idiag[k]
@@ -448,10 +448,10 @@ def lu5_solve(A, piv, idiag, b):
     x = b
     for k in ti.static(range(5)):          # all row swaps first (the multipliers were swapped with the rows)
         for r in ti.static(range(k + 1, 5)):
-            if piv[k] == r:
-                tmp = x[k]
-                x[k] = x[r]
-                x[r] = tmp
+            sw = piv[k] == r
+            x_k = x[k]
+            x[k] = ti.select(sw, x[r], x_k)
+            x[r] = ti.select(sw, x_k, x[r])
     for k in ti.static(range(5)):
         for r in ti.static(range(k + 1, 5)):
             x[r] -= A[r, k] * x[k]
@@ -508,12 +508,27 @@ def ros4_step(y, fy, J, c, h):
     for j in ti.static(range(5)):
         G[j, j] += ig
     A, piv, idiag = lu5(G)
-    k1 = lu5_solve(A, piv, idiag, fy)
-    f2 = rhs(y + ROS_A21 * k1, c)
-    k2 = lu5_solve(A, piv, idiag, f2 + (ROS_C21 * ih) * k1)
-    f3 = rhs(y + ROS_A31 * k1 + ROS_A32 * k2, c)
-    k3 = lu5_solve(A, piv, idiag, f3 + ih * (ROS_C31 * k1 + ROS_C32 * k2))
-    k4 = lu5_solve(A, piv, idiag, f3 + ih * (ROS_C41 * k1 + ROS_C42 * k2 + ROS_C43 * k3))
+    k1 = vec5(0.0)
+    k2 = vec5(0.0)
+    k3 = vec5(0.0)
+    k4 = vec5(0.0)
+    F = fy
+    # the four stages in one runtime loop, so that rhs and the solve are inlined once each (compile time)
+    for i in range(4):
+        if i == 1 or i == 2:          # stage 4 reuses stage 3's f (a_4j = a_3j)
+            F = rhs(y + ti.select(i == 1, ROS_A21, ROS_A31) * k1 + ti.select(i == 1, 0.0, ROS_A32) * k2, c)
+        c1 = ti.select(i == 1, ROS_C21, ti.select(i == 2, ROS_C31, ti.select(i == 3, ROS_C41, 0.0)))
+        c2 = ti.select(i == 2, ROS_C32, ti.select(i == 3, ROS_C42, 0.0))
+        c3 = ti.select(i == 3, ROS_C43, 0.0)
+        x = lu5_solve(A, piv, idiag, F + ih * (c1 * k1 + c2 * k2 + c3 * k3))
+        if i == 0:
+            k1 = x
+        elif i == 1:
+            k2 = x
+        elif i == 2:
+            k3 = x
+        else:
+            k4 = x
     ynew = y + ROS_M[0] * k1 + ROS_M[1] * k2 + ROS_M[2] * k3 + ROS_M[3] * k4
     err = ROS_E[0] * k1 + ROS_E[1] * k2 + ROS_E[2] * k3 + ROS_E[3] * k4
     return ynew, err
@@ -549,13 +564,18 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
         atol = vec5(0.0)
         for j in ti.static(range(5)):
             atol[j] = rtol * atol_rel * ti.max(ti.abs(y[j]), ROS_SCALE_FLOOR[j])
-        fy, J = rhs_and_jacobian(y, c)
+        fy = vec5(0.0)
+        J = mat5(0.0)
+        fresh = True              # f and J are evaluated at the top of the loop only (one inlined copy)
         t = ti.cast(0.0, ti.f64)
         h = ti.min(h0, span)
         nacc = 0
         nrej = 0
         flag = 0
         while span - t > 1e-12 * span:
+            if fresh:
+                fy, J = rhs_and_jacobian(y, c)
+                fresh = False
             last = h >= (span - t) * (1.0 - 1e-9)
             hh = h
             if last:
@@ -583,7 +603,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
                 y = yc
                 t = span if last else t + hh
                 nacc += 1
-                fy, J = rhs_and_jacobian(y, c)
+                fresh = True
                 h = ti.max(h, hh * fac) if last else hh * fac
             else:
                 nrej += 1
