@@ -55,8 +55,16 @@ ROS_C21, ROS_C31, ROS_C32 = -7.137615036412310, 2.580708087951457, 0.65159500764
 ROS_C41, ROS_C42, ROS_C43 = -2.137148994382534, -0.3214669691237626, -0.6949742501781779
 ROS_M = (2.255570073418735, 0.2870493262186792, 0.4353179431840180, 1.093502252409163)
 ROS_E = (-0.2815431932141155, -0.07276199124938920, -0.1082196201495311, -1.093502252409163)
-#: RVEs per parallel block of the adaptive kernel (RVEs differ in their number of steps)
-ADAPTIVE_BLOCK_DIM = 16
+#: RVEs per parallel block on the CPU (small blocks balance the two threads on small sections and the RVEs'
+#: different step counts of the adaptive kernel); on CUDA a block of GPU threads
+CPU_BLOCK_DIM = 16
+CUDA_BLOCK_DIM = 128
+
+
+def block_dim() -> int:
+    """The parallel block size for the active arch (evaluated when a kernel compiles)."""
+    from taichi_bone import runtime
+    return CUDA_BLOCK_DIM if runtime.is_initialised() and runtime.current().arch == "cuda" else CPU_BLOCK_DIM
 #: step-size controller: h_new = h·clip(SAFETY·err^(-1/4), FAC_MIN, FAC_MAX) (Hairer & Wanner §IV.8)
 ROS_SAFETY = 0.9
 ROS_FAC_MIN = 0.2
@@ -313,7 +321,7 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
     # Small blocks balance the threads on small sections: each RVE costs thousands of substeps, so the
     # scheduling overhead of many blocks is nil, while Taichi's default blocks left one of two threads idle
     # for part of a launch with ~700-900 RVEs (measured 93 -> 65 ns per RVE-substep on 707 RVEs; 45 at 1e4+).
-    ti.loop_config(block_dim=16)
+    ti.loop_config(block_dim=ti.static(block_dim()))
     for i in range(state.shape[0]):
         c, y = load_rve(state, mu, member, params, i)
         flag = 0
@@ -558,7 +566,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
             step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite).
         steps: (n, 2) int32 output: accepted and rejected steps of each RVE.
     """
-    ti.loop_config(block_dim=ADAPTIVE_BLOCK_DIM)
+    ti.loop_config(block_dim=ti.static(block_dim()))
     for i in range(state.shape[0]):
         c, y = load_rve(state, mu, member, params, i)
         atol = vec5(0.0)
