@@ -9,6 +9,8 @@ indexes them. Runs are stored under ``DIR/runs/`` and reused when present.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -38,14 +40,23 @@ def _caption(scenario: str, params: ModelParams, extra: str = "") -> str:
             f"dt_mech = {params.numerics.dt_mech_day:g} d" + (f"; {extra}" if extra else ""))
 
 
+def _fingerprint(members, *extra) -> str:
+    """A hash of every parameter (numerics included) of ``members`` and ``extra``: stored runs are reused only
+    when it matches."""
+    text = json.dumps([dataclasses.asdict(p) for p in members] + [repr(e) for e in extra], sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()
+
+
 def _run_once(section, members, labels, scenario, out: Path, fbm_cap, progress) -> Path:
-    """Run an ensemble into ``out`` unless a complete result is already there."""
-    summary = out / "summary.json"
-    if summary.exists():
+    """Run an ensemble into ``out`` unless a complete result of the same parameters is already there."""
+    summary, stamp = out / "summary.json", out / "parameters.sha1"
+    key = _fingerprint(members, scenario.to_dict(), fbm_cap, section.spacing_mm)
+    if summary.exists() and stamp.exists() and stamp.read_text() == key:
         s = json.loads(summary.read_text())
         if s.get("labels") == list(labels) and abs(s.get("duration_days", -1) - scenario.duration_days) < 1e-9:
             return out / "result.nc"
     run_case(section, members, scenario, out, labels=labels, fbm_cap=fbm_cap, progress=progress, dumps=False)
+    stamp.write_text(key)
     return out / "result.nc"
 
 
@@ -120,11 +131,12 @@ def make_all(out: Path, params: ModelParams, section: Section, years: float = 40
     # Fig. 10: Appendix B, one RVE for several mechanics update intervals
     dts = (250.0, 365.0, 730.0, 1825.0, 3650.0) if not quick else (250.0, 365.0, 730.0)
     dt_json = out / "runs" / "dt_mech.json"
-    if dt_json.exists() and json.loads(dt_json.read_text()).get("years") == years:
+    key = _fingerprint([params], dts, years, fbm_cap, section.spacing_mm)
+    if dt_json.exists() and json.loads(dt_json.read_text()).get("parameters_sha1") == key:
         r = json.loads(dt_json.read_text())
     else:
         r = studies.dt_mech_study(section, params, dt_mech_days=dts, years=years, fbm_cap=fbm_cap)
-        dt_json.write_text(json.dumps(r))
+        dt_json.write_text(json.dumps({**r, "parameters_sha1": key}))
     t = np.asarray(r["times_day"])
     curves10 = {f"Δt = {d:g} d": (t, np.asarray(v)) for d, v in zip(r["dt_mech_day"], r["probe_fbm"])}
     cap10 = (f"Fig. 10 (Appendix B): fbm of the RVE nearest (y, z) = (0, -10) mm from the NC, at "

@@ -100,6 +100,13 @@ def test_figures_quick(tmp_path):
         im = iio.imread(png)
         assert im.ndim == 3 and im.shape[0] > 200 and im.shape[1] > 200
     assert "preset 'paper'" in md
+    # stored runs carry the fingerprint of their parameters and are reused only when it matches
+    from taichi_bone import figures
+    stamp = (tmp_path / "runs" / "osteoporosis" / "parameters.sha1").read_text()
+    p = preset("paper")
+    assert figures._fingerprint([p], 1) == figures._fingerprint([preset("paper")], 1)
+    assert figures._fingerprint([p], 1) != figures._fingerprint([p.with_values(numerics={"rtol": 1e-7})], 1)
+    assert len(stamp) == 40
 
 
 def test_calibrate_and_study_commands_write_json(tmp_path):
