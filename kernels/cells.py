@@ -545,22 +545,26 @@ def ros4_step(y, fy, J, c, h):
 @ti.kernel
 def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
                      member: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     params: ti.types.ndarray(dtype=ti.f64, ndim=2), span: ti.f64, h0: ti.f64, rtol: ti.f64,
-                     atol_rel: ti.f64, max_steps: ti.i32, flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     params: ti.types.ndarray(dtype=ti.f64, ndim=2), span: ti.f64,
+                     hstep: ti.types.ndarray(dtype=ti.f64, ndim=1), rtol: ti.f64, atol_rel: ti.f64,
+                     max_steps: ti.i32, flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
                      steps: ti.types.ndarray(dtype=ti.i32, ndim=2)):
     """Advance every RVE by ``span`` days with the adaptive ROS4 scheme, in place.
 
-    Each RVE starts with step ``min(h0, span)`` and controls its own step size: a step is accepted when the
+    Each RVE starts with step ``min(hstep[i], span)`` and controls its own step size: a step is accepted when the
     RMS over the five components of ``e_j / (atol_j + rtol·max(|y_j|, |y⁺_j|))`` is ≤ 1, where ``e`` is the
     difference of the clipped 4th- and 3rd-order states (so a bound that both cross costs no step size) and
     ``atol_j = rtol·atol_rel·max(|y_j(launch start)|, ROS_SCALE_FLOOR[j])``; a step whose state is non-finite or has a
     cell density below ``−(atol_j + rtol·|y_j|)`` is rejected. After each accepted step fbm is clipped to
-    [0, 1] and the cells to ≥ 0 (as the fixed-substep schemes). A launch is a pure function of the state.
+    [0, 1] and the cells to ≥ 0 (as the fixed-substep schemes). ``hstep`` is part of the integrator's state: on
+    return it holds each RVE's next step (the last proposal, not cut to the end of the span), so consecutive
+    launches continue with the step size they reached; a launch is a pure function of (state, hstep).
 
     Args:
         state: (n, 5) [OCp, OCa, OBp, OBa, fbm]; updated in place.
         mu, member, params: as :func:`advance`.
-        span: interval [day]; h0: first trial step [day]; rtol, atol_rel: tolerances (see above).
+        span: interval [day]; hstep: (n,) first trial step of each RVE [day], updated in place;
+        rtol, atol_rel: tolerances (see above).
         max_steps: step budget (accepted + rejected) per RVE.
         flags: (n,) int32 output: 0, or ``8·accepted + reason`` (FLAG_STIFF: the step budget ran out or the
             step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite).
@@ -576,7 +580,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
         J = mat5(0.0)
         fresh = True              # f and J are evaluated at the top of the loop only (one inlined copy)
         t = ti.cast(0.0, ti.f64)
-        h = ti.min(h0, span)
+        h = ti.min(hstep[i], span)
         nacc = 0
         nrej = 0
         flag = 0
@@ -625,6 +629,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
         for j in ti.static(range(5)):
             state[i, j] = y[j]
         flags[i] = flag
+        hstep[i] = h
         steps[i, 0] = nacc
         steps[i, 1] = nrej
 

@@ -354,7 +354,8 @@ def _time_adaptive(state0, prm, span, rtol=1e-6, repeats=3):
         y = state0.copy()
         _sync()
         t0 = time.perf_counter()
-        K.advance_adaptive(y, mu, mem, prm, float(span), 0.25, rtol, ATOL_REL, MAX_ADAPTIVE_STEPS, flags, steps)
+        K.advance_adaptive(y, mu, mem, prm, float(span), np.full(n, 0.25), rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
+                           flags, steps)
         _sync()
         times.append(time.perf_counter() - t0)
     if np.any(flags):

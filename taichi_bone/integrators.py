@@ -164,7 +164,7 @@ class CellIntegrator:
         self.last_flags: np.ndarray | None = None
         self.last_steps: np.ndarray | None = None
 
-    def advance(self, state, mu, member, t_span_days: float, dt: float, out=None) -> np.ndarray:
+    def advance(self, state, mu, member, t_span_days: float, dt: float, out=None, hstep=None) -> np.ndarray:
         """Advance ``state`` by ``t_span_days`` with substeps ``≤ dt`` and μ frozen.
 
         Args:
@@ -175,6 +175,9 @@ class CellIntegrator:
             dt: requested substep [day]; the effective one is ``span/ceil(span/dt)``. For ``ros4``: the first
                 trial step of every RVE.
             out: optional C-contiguous float64 ``(n, 5)`` array to write into (may be ``state`` itself).
+            hstep: ``ros4`` only: optional C-contiguous float64 ``(n,)`` array of each RVE's first trial step,
+                updated in place with the step each RVE reached (pass the same array to the next call to
+                continue with it; without it every RVE starts from ``dt``).
 
         Returns:
             The new state ``(n, 5)``.
@@ -195,8 +198,14 @@ class CellIntegrator:
         flags = np.zeros(y.shape[0], dtype=np.int32)
         if self.adaptive:
             steps = np.zeros((y.shape[0], 2), dtype=np.int32)
+            if hstep is None:
+                hstep = np.full(y.shape[0], float(dt))
+            elif not (isinstance(hstep, np.ndarray) and hstep.shape == (y.shape[0],) and hstep.dtype == np.float64
+                      and hstep.flags.c_contiguous and np.all(np.isfinite(hstep)) and np.all(hstep > 0)):
+                raise BadInput(f"hstep must be a C-contiguous float64 array of shape ({y.shape[0]},) with finite "
+                               "positive steps [day]; start from numpy.full(n, numerics.dt_day).")
             if nsteps > 0 and y.shape[0] > 0:
-                K.advance_adaptive(out, m, mem, self.params, float(t_span_days), float(dt), self.rtol, ATOL_REL,
+                K.advance_adaptive(out, m, mem, self.params, float(t_span_days), hstep, self.rtol, ATOL_REL,
                                    MAX_ADAPTIVE_STEPS, flags, steps)
             nsteps = MAX_ADAPTIVE_STEPS
         else:
@@ -267,11 +276,12 @@ def _ros4_step_numpy(y, fy, J, mu, rows, h):
 
 
 def _ros4_numpy(y, mu, rows, span, h0, rtol):
-    """Vectorised adaptive ROS4 over RVEs, each with its own time and step (the kernel's decisions)."""
+    """Vectorised adaptive ROS4 over RVEs, each with its own time and step (the kernel's decisions).
+    ``h0``: (n,) first trial steps; returns (y, flags, steps, next steps)."""
     n = y.shape[0]
     atol = rtol * ATOL_REL * np.maximum(np.abs(y), np.asarray(ROS_SCALE_FLOOR))
     t = np.zeros(n)
-    h = np.full(n, min(h0, span))
+    h = np.minimum(np.asarray(h0, dtype=np.float64), span)
     steps = np.zeros((n, 2), dtype=np.int64)
     flags = np.zeros(n, dtype=np.int32)
     fy = C.rhs_clipped(y, mu, rows)
@@ -309,7 +319,7 @@ def _ros4_numpy(y, mu, rows, span, h0, rtol):
         over = active & (steps.sum(axis=1) >= MAX_ADAPTIVE_STEPS)
         flags[over] = (8 * steps[over, 0] + FLAG_STIFF).astype(np.int32)
         active &= ~over
-    return y, flags, steps
+    return y, flags, steps, h
 
 
 def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: float,
@@ -339,7 +349,7 @@ def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: floa
     if scheme in ADAPTIVE_SCHEMES:
         if nsteps == 0 or y.shape[0] == 0:
             return y
-        y, flags, _ = _ros4_numpy(y, m, rows, float(t_span_days), float(dt), rtol)
+        y, flags, _, _ = _ros4_numpy(y, m, rows, float(t_span_days), np.full(y.shape[0], float(dt)), rtol)
         if np.any(flags):
             _raise_unstable(flags, scheme, dt_eff, MAX_ADAPTIVE_STEPS)
         return y

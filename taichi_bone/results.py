@@ -60,6 +60,7 @@ FIELDS: dict[str, tuple[str, str]] = {
     "psi_micro_GPa": ("GPa", "bone matrix (microscopic) strain energy density"),
     "psi_tissue_GPa": ("GPa", "tissue strain energy density"),
     "eps_xx": ("1", "axial tissue strain eps_xx"),
+    "h_day": ("day", "next trial step of the adaptive cell integrator (ros4), restored on resume"),
 }
 
 #: Snapshot series per member: name -> (units, long_name).

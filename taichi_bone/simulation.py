@@ -141,6 +141,9 @@ class Simulation:
         self.scheme = num.scheme
         self.dt_day = num.dt_day
         self.rtol = num.rtol
+        # the adaptive scheme's step size per RVE is part of the state: each launch continues with the step the
+        # previous one reached (saves the ramp-up from dt_day at every interval); snapshots store it for resume
+        self.hstep = np.full(self.K * self.n, float(num.dt_day))
         self.n_substeps_done = 0
         self.rve_steps_done = 0
 
@@ -199,6 +202,7 @@ class Simulation:
         f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
         f["psi_tissue_GPa"] = np.stack([b.psi_tissue_GPa for b in self._last_beam])
         f["eps_xx"] = np.stack([b.eps_xx for b in self._last_beam])
+        f["h_day"] = self.hstep.reshape(self.K, self.n).copy()
         s = {"bone_area_mm2": self.bone_area_mm2(),
              "load_factor": np.full(self.K, self.scenario.load_at(self.t_day)),
              "PTH_pM": np.array([self.scenario.pth_at(self.t_day, p) for p in self.members]),
@@ -251,7 +255,8 @@ class Simulation:
                 t0 = time.perf_counter()
                 flat = self.state.reshape(-1, 5)   # a view: the kernel updates self.state in place
                 integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
-                integ.advance(flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat)
+                integ.advance(flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat,
+                              hstep=self.hstep)
                 # fixed schemes: the substeps; ros4: the accepted steps of the slowest RVE (the critical path)
                 nsteps = int(integ.last_steps[:, 0].max()) if integ.adaptive else substeps_for(span, self.dt_day)[0]
                 if self.n_substeps_done == 0:
@@ -291,6 +296,8 @@ class Simulation:
         for kind in self.mu_kinds:
             if f"mu_{kind}" in fields:
                 self.mu_kinds[kind][:] = fields[f"mu_{kind}"]
+        if "h_day" in fields:     # files written before the step size was stored restart from dt_day
+            self.hstep[:] = np.asarray(fields["h_day"], dtype=np.float64).reshape(-1)
         self.t_day = float(t_day)
 
     def describe(self) -> dict:

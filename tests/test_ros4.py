@@ -140,3 +140,24 @@ def test_bad_tolerance_and_exhausted_budget(monkeypatch):
         CellIntegrator(prm, "ros4").advance(y0, -0.5, 0, YEAR, 0.25)
     with pytest.raises(UnstableStep, match="step budget"):
         advance_numpy(y0, -0.5, 0, prm, YEAR, 0.25, "ros4")
+
+
+def test_step_size_carries_over_between_launches():
+    prm, mu, _ = CASES["paper PTH 5 y"]
+    y0 = cells.steady_state(np.array([0.3, 0.6, 0.9]), prm)
+    integ = CellIntegrator(prm, "ros4")
+    fresh = 0
+    y = y0.copy()
+    for _ in range(4):
+        y = integ.advance(y, mu, 0, YEAR, 0.25)
+        fresh += int(integ.last_steps[:, 0].sum())
+    h = np.full(3, 0.25)
+    carried = 0
+    z = y0.copy()
+    for _ in range(4):
+        z = integ.advance(z, mu, 0, YEAR, 0.25, hstep=h)
+        carried += int(integ.last_steps[:, 0].sum())
+    assert np.all(h > 1.0) and carried < fresh           # the reached step is kept: no ramp-up from 0.25 d
+    np.testing.assert_allclose(z[:, 4], y[:, 4], rtol=1e-6)   # the same solution within the tolerance
+    with pytest.raises(BadInput, match="hstep"):
+        integ.advance(y0, mu, 0, YEAR, 0.25, hstep=np.zeros(3))
