@@ -397,21 +397,21 @@ def jacobian(y, c, q_oc, q_ob):
     dF1 = c.DOCp * c.kOCp * i_p * i_p * OCp                             # ∂F_OCa/∂RANKL
     dr = -c.kOBp * i_r * i_r                                            # ∂π_rep/∂TGFβ
     J = mat5(0.0)
-    J[0, 0] = dF0 * L_ocp - c.DOCp * b
+    J[0, 0] = dF0 * L_ocp - c.DOCp * b                                   # row OCp: eq. dOCpdt
     J[0, 2] = dF0 * L_obp
     J[0, 3] = dF0 * L_oba
     J[0, 4] = (q_oc2 - q_oc) * ihf * a
-    J[1, 0] = dF1 * L_ocp + c.DOCp * b
+    J[1, 0] = dF1 * L_ocp + c.DOCp * b                                   # row OCa: eq. dOCadt
     J[1, 1] = -c.AOCa * (T * i_a + c.kOCa * i_a * i_a * c.cT1 * OCa)
     J[1, 2] = dF1 * L_obp
     J[1, 3] = dF1 * L_oba
-    J[2, 1] = (q_ob * c.kOBu * i_b * i_b - c.DOBp * dr * OBp) * c.cT1
+    J[2, 1] = (q_ob * c.kOBu * i_b * i_b - c.DOBp * dr * OBp) * c.cT1    # row OBp: eq. dOBpdt
     J[2, 2] = c.POBp - c.DOBp * r
     J[2, 4] = (q_ob2 - q_ob) * ihf * T * i_b
-    J[3, 1] = c.DOBp * dr * OBp * c.cT1
+    J[3, 1] = c.DOBp * dr * OBp * c.cT1                                  # row OBa: eq. dOBadt
     J[3, 2] = c.DOBp * r
     J[3, 3] = -c.AOBa
-    J[4, 1] = -c.sfkres
+    J[4, 1] = -c.sfkres                                                  # row fbm: eq. fbm with s_f (§4)
     J[4, 3] = c.sfkform
     if fbm_pinned(y, c):                     # fbm held on its bound: no fbm row or column (see rhs)
         for j in ti.static(range(5)):
