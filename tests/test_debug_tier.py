@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parent
 
 @pytest.mark.skipif(os.environ.get("TAICHI_BONE_TEST_DEBUG") == "1", reason="already the debug tier")
 def test_kernel_tests_pass_with_bounds_checks(tmp_path):
-    files = ["test_beam.py", "test_cells.py", "test_stimulus.py", "test_integrators.py", "test_micromechanics.py"]
+    files = ["test_beam.py", "test_cells.py", "test_stimulus.py", "test_integrators.py", "test_ros4.py",
+             "test_micromechanics.py"]
     env = dict(os.environ, TAICHI_BONE_TEST_DEBUG="1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(ROOT.parent),
                         "-c", str(ROOT.parent / "pyproject.toml"), *[str(ROOT / f) for f in files]],

@@ -174,3 +174,17 @@ def test_computed_instability_bands_agree_with_finite_difference_eigenvalues():
             assert max_real_eig(inside, prm) > 1e-6, (name, lo, hi)
             for out in ([hi * 1.05] if hi < 0.5 else []) + ([lo - 2e-3 * (1 - lo)] if lo > 0.5 else []):
                 assert max_real_eig(out, prm) < 1e-6, (name, out)
+
+
+def test_default_integrator_is_converged_for_the_40_year_staggered_run(young, paper):
+    """The whole staggered run (micro feedback, mechanics every 2 years): the default ros4 at rtol 1e-6 against
+    rtol 1e-9, and the fixed-substep mprk22 at 0.25 d against both."""
+    p = paper.with_values(stimulus={"kind": "micro"})
+    scen = scenarios.osteoporosis(40.0)
+    loss = {}
+    for name, num in (("default", {}), ("tight", {"rtol": 1e-9}), ("mprk22", {"scheme": "mprk22"})):
+        rec = Simulation(young, [p.with_values(numerics=num) if num else p], scen).run()
+        loss[name] = -rec.relative_area_change()[0, -1]
+    assert abs(loss["default"] / loss["tight"] - 1) < 2e-5, loss
+    assert 1e-5 < abs(loss["mprk22"] / loss["tight"] - 1) < 1e-3, loss      # mprk22's O(dt²) error is visible
+    assert 0.13 < loss["tight"] < 0.16
