@@ -19,8 +19,8 @@ Schemes (MODEL_SPEC §11):
 
 After each (accepted) step fbm is clipped to [0, 1] and the cells to ≥ 0. For the fixed-substep schemes the
 span of one call is cut into ``nsteps = ceil(span/dt)`` equal substeps ``dt_eff = span/nsteps ≤ dt``. Every call
-is a pure function of the state it is given (the adaptive scheme restarts its step size from ``dt``), so a
-run split into other intervals, or resumed, gives the same result for the same intervals.
+is a pure function of what it is given: the state and, for ``ros4``, each RVE's step size (``hstep``, which the
+simulation keeps with the state and writes to its snapshots), so a resumed run gives the same result.
 """
 from __future__ import annotations
 
