@@ -7,9 +7,12 @@
 
 Each calibration is a 1-D monotone root find. The batched method evaluates K candidates in the
 same kernel launches (one ensemble run per round) and narrows the bracket by K each round; the
-sequential method (Brent, one run per evaluation) is kept as the reference the benchmark
-compares against. Targets, windows and tolerances are arguments with the paper's values as
-defaults, and every result records the fitted value and the achieved target.
+sequential method (Brent, one run per evaluation) is the reference the benchmark compares against.
+``method="auto"`` (the default) takes Brent on the CPU, where one launch of K·n RVEs costs K times one of n
+and Brent needs fewer runs (measured: 0.56 s against 2.55 s for P_PTH^OP on 2 cores), and the batched
+method on CUDA, where extra candidates ride in idle GPU threads. Targets, windows and tolerances are
+arguments with the paper's values as defaults, and every result records the fitted value, the achieved
+target and the method used.
 """
 from __future__ import annotations
 
@@ -121,7 +124,7 @@ def _run_losses(section: Section, members: list[ModelParams], scenario: Scenario
 
 
 def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.01, window_days: float = YEAR,
-                  xtol_pM: float = 2e-5, method: str = "batched", per_round: int = 6,
+                  xtol_pM: float = 2e-5, method: str = "auto", per_round: int = 6,
                   search_excess_pM: Sequence[float] = (1e-3, 300.0), fbm_cap: float | None = None
                   ) -> CalibrationResult:
     """Fit P_PTH^OP so that the total bone area falls by ``target_loss`` over ``window_days``,
@@ -133,7 +136,8 @@ def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.
         target_loss: fraction of the total area lost over the window (paper: 1 %/yr, first year).
         window_days: the window (365 d).
         xtol_pM: bracket width at which to stop (pM).
-        method: ``"batched"`` (K candidates per ensemble run) or ``"sequential"`` (Brent, one run each).
+        method: ``"batched"`` (K candidates per ensemble run), ``"sequential"`` (Brent, one run each) or
+            ``"auto"`` (sequential on the CPU, batched on CUDA).
         search_excess_pM: log-spaced range of P_PTH^OP - P_PTH searched in the first round.
     """
     _check_target(target_loss, window_days)
@@ -153,7 +157,7 @@ def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.
 
 def calibrate_kappa(section: Section, params: ModelParams, kind: str = "micro", target_loss: float = 0.018,
                     window_days: float = HALF_YEAR, load_factor: float = 0.2, rtol: float = 1e-4,
-                    method: str = "batched", per_round: int = 6, search_pM_per_day: Sequence[float] = (0.1, 1e7),
+                    method: str = "auto", per_round: int = 6, search_pM_per_day: Sequence[float] = (0.1, 1e7),
                     fbm_cap: float | None = None) -> CalibrationResult:
     """Fit κ of the ``kind`` stimulus so that ``window_days`` at ``load_factor`` loads lose ``target_loss``
     of the total bone area (MODEL_SPEC §10.1: 1.8 % in 6 months at 0.2 loads)."""
@@ -182,10 +186,19 @@ def _check_target(target_loss, window_days):
         raise BadInput(f"calibration window must be a positive number of days, got {window_days!r}")
 
 
+def resolve_method(method: str) -> str:
+    """``"auto"`` -> ``"batched"`` on CUDA, ``"sequential"`` otherwise; other names unchanged."""
+    if method != "auto":
+        return method
+    from . import runtime
+    return "batched" if runtime.is_initialised() and runtime.current().arch == "cuda" else "sequential"
+
+
 def _fit(name, unit, evaluate, target, offset, search, xtol, method, per_round, base, stimulus_kind, window,
          description, relative_tol=0.0) -> CalibrationResult:
     t0 = time.perf_counter()
     lo, hi = search
+    method = resolve_method(method)
     if method == "batched":
         # First round log-spaced over the whole search range, later rounds uniform inside the bracket.
         cands = offset + np.geomspace(lo, hi, 12)
@@ -196,7 +209,7 @@ def _fit(name, unit, evaluate, target, offset, search, xtol, method, per_round, 
                                                 xtol, relative_tol)
         rounds = evaluations
     else:
-        raise BadInput(f"unknown calibration method {method!r}; use 'batched' or 'sequential'")
+        raise BadInput(f"unknown calibration method {method!r}; use 'auto', 'batched' or 'sequential'")
     achieved = float(evaluate([x])[0])
     return CalibrationResult(quantity=name, unit=unit, fitted=float(x), target=target, achieved=achieved,
                              target_description=description, preset=base.preset,

@@ -356,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/calibration")
     p.add_argument("--target", type=float, default=None, help="target loss as a fraction (0.01 = 1 %%)")
     p.add_argument("--window-days", type=float, default=None, help="calibration window (days)")
-    p.add_argument("--method", choices=["batched", "sequential"], default="batched")
+    p.add_argument("--method", choices=["auto", "batched", "sequential"], default="auto",
+                   help="root finder: auto (Brent on the CPU, batched ensembles on CUDA), batched or sequential")
 
     p = add("study", cmd_study, "The paper's studies: dt-mech (Appendix B) or stimulus (none/micro/tissue over "
                                 "40 years of osteoporosis).", (common, cfgp))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from taichi_bone import calibration, scenarios, studies
+from taichi_bone.errors import BadInput
 from taichi_bone.params import preset
 from taichi_bone.simulation import Simulation, instability_bands
 
@@ -188,3 +189,12 @@ def test_default_integrator_is_converged_for_the_40_year_staggered_run(young, pa
     assert abs(loss["default"] / loss["tight"] - 1) < 2e-5, loss
     assert 1e-5 < abs(loss["mprk22"] / loss["tight"] - 1) < 1e-3, loss      # mprk22's O(dt²) error is visible
     assert 0.13 < loss["tight"] < 0.16
+
+
+def test_auto_calibration_method_is_brent_on_the_cpu(young, paper):
+    assert calibration.resolve_method("auto") == "sequential"      # the test session runs on the CPU
+    assert calibration.resolve_method("batched") == "batched"
+    r = calibration.calibrate_pth(young, paper, xtol_pM=1e-3)
+    assert r.method == "sequential" and abs(r.achieved - 0.01) < 1e-3
+    with pytest.raises(BadInput, match="auto"):
+        calibration.calibrate_pth(young, paper, method="newton")
