@@ -69,11 +69,11 @@ def block_dim() -> int:
 ROS_SAFETY = 0.9
 ROS_FAC_MIN = 0.2
 ROS_FAC_MAX = 6.0
-#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm in the Jacobian
-JAC_FBM_REL_STEP = 1e-7
+#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm in the Jacobian (shared with the NumPy twin)
+JAC_FBM_REL_STEP = C.JAC_FBM_REL_STEP
 #: |P − D| at or below this multiple of max(P, D) (16 units of round-off) counts as an exact balance in the
 #: adaptive scheme (see ``net_rate``): a relative rate below 4e-15 per day changes a state by < 6e-11 in 40 years
-ROUNDOFF_CANCEL = 16 * 2.0 ** -52
+ROUNDOFF_CANCEL = C.ROUNDOFF_CANCEL
 #: absolute tolerance per component: rtol·atol_rel·max(|y at the start of the launch|, ROS_SCALE_FLOOR) with
 #: floors 1e-9 pM for the cells and 1e-3 for fbm (an RVE that starts a launch at fbm = 0 may form bone again)
 ROS_SCALE_FLOOR = (1e-9, 1e-9, 1e-9, 1e-9, 1e-3)

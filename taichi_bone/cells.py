@@ -431,7 +431,7 @@ def steady_state_table(fbm_array, params: ModelParams) -> dict:
             "RANKL_pM": s["RANKL"], "OPG_pM": s["OPG"]}
 
 
-#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm (same as the kernel)
+#: relative step of the one-sided difference for ∂(Q_OC, Q_OB)/∂fbm (the kernel uses the same constant)
 JAC_FBM_REL_STEP = 1e-7
 
 
