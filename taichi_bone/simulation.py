@@ -81,7 +81,10 @@ def instability_bands(p: ModelParams) -> tuple[tuple[float, float], ...]:
     """fbm intervals where the calibrated healthy steady state of ``p`` is linearly unstable (computed from the
     Jacobian by :func:`taichi_bone.cells.unstable_bands`; cached per parameter set). Paper preset:
     (0, 1.05e-3) and (0.9807, 1); MODEL_SPEC §11 gives "above about 0.985" for the upper band."""
-    return _bands_of_row(np.ascontiguousarray(cells.pack_parameters(p), dtype=np.float64).tobytes())
+    # at μ = 0 and normal PTH neither κ nor λ enters the Jacobian: zero them so that the candidates of a κ or λ
+    # calibration share one cached computation
+    row = cells.pack_parameters(p, None, 0.0, 0.0)
+    return _bands_of_row(np.ascontiguousarray(row, dtype=np.float64).tobytes())
 
 
 class Simulation:
