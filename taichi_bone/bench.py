@@ -510,7 +510,7 @@ def _equal_accuracy(kern: dict, sp: list) -> dict:
             "scipy_s": best["t_scaled_s"], "ratio": best["t_scaled_s"] / kern["kernel_s"], "matched": bool(good)}
 
 
-def bench_baselines(env, commit, quick: bool, kernel_rate: float | None = None) -> tuple[list, dict]:
+def bench_baselines(env, commit, quick: bool) -> tuple[list, dict]:
     """Kernel (the configurations of :data:`KERNEL_CONFIGS`) vs NumPy twins vs SciPy per-RVE loops on the same
     work, errors vs a tight Radau reference, and the speed ratio at equal accuracy for each kernel configuration."""
     from . import reference

@@ -151,8 +151,8 @@ class CellIntegrator:
         rtol: relative tolerance of the adaptive scheme (ignored by the others).
 
     Taichi must be initialised (:func:`taichi_bone.runtime.init`) before :meth:`advance` is called.
-    After each call, ``last_steps`` holds the steps of every RVE: ``(n, 2)`` accepted and rejected steps for
-    ``ros4``, the number of substeps for the others.
+    After each call, ``last_steps`` holds the steps of every RVE, ``(n, 2)``: accepted and rejected steps (for
+    the fixed-substep schemes the number of substeps and 0).
     """
 
     def __init__(self, params_matrix, scheme: str = "ros4", rtol: float = DEFAULT_RTOL):
@@ -209,7 +209,8 @@ class CellIntegrator:
                                    MAX_ADAPTIVE_STEPS, flags, steps)
             nsteps = MAX_ADAPTIVE_STEPS
         else:
-            steps = np.full(y.shape[0], nsteps, dtype=np.int32)
+            steps = np.zeros((y.shape[0], 2), dtype=np.int32)
+            steps[:, 0] = nsteps
             if nsteps > 0 and y.shape[0] > 0:
                 K.advance(out, m, mem, self.params, nsteps, dt_eff, self.code, flags)
         self.last_flags = flags

@@ -27,7 +27,7 @@ import numpy as np
 from . import beam as beam_mod
 from . import cells, stimulus
 from .errors import BadInput
-from .integrators import CellIntegrator, substeps_for
+from .integrators import CellIntegrator
 from .params import PRESET_NOTES, ModelParams
 from .runtime import single_threaded_blas
 from .scenarios import Scenario
@@ -260,12 +260,12 @@ class Simulation:
                 integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
                 integ.advance(flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat,
                               hstep=self.hstep)
-                # fixed schemes: the substeps; ros4: the accepted steps of the slowest RVE (the critical path)
-                nsteps = int(integ.last_steps[:, 0].max()) if integ.adaptive else substeps_for(span, self.dt_day)[0]
+                # steps of the slowest RVE (the critical path; the substeps of a fixed scheme) and of all RVEs
+                accepted = integ.last_steps[:, 0]
                 if self.n_substeps_done == 0:
                     compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
-                self.n_substeps_done += nsteps
-                self.rve_steps_done += int(integ.last_steps[:, 0].sum()) if integ.adaptive else nsteps * flat.shape[0]
+                self.n_substeps_done += int(accepted.max()) if accepted.size else 0
+                self.rve_steps_done += int(accepted.sum())
                 self.t_day = float(t)
             updated = False
             if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
