@@ -2,5 +2,6 @@
 
 * ``cells``: the cell population / fbm substep kernel (MODEL_SPEC §2-§6, §11);
 * ``mechanics``: Mori-Tanaka homogenisation, deterministic section sums and SEDs (MODEL_SPEC §7-§8);
-* ``stimulus``: the mechanical stimulus and its couplings (MODEL_SPEC §9).
+* ``stimulus``: the mechanical stimulus and its couplings (MODEL_SPEC §9);
+* ``probe``: a calibration kernel of the runtime (finds Taichi's CPU worker threads).
 """

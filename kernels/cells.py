@@ -542,96 +542,117 @@ def ros4_step(y, fy, J, c, h):
     return ynew, err
 
 
+@ti.func
+def ros4_segment(y, c, span, h, rtol, atol_rel, max_steps):
+    """Advance one RVE by ``span`` days from y with first trial step ``min(h, span)``: the step-size control of
+    :func:`advance_adaptive`. Returns ``(y, h, accepted, rejected, flag)``, h being the next proposal."""
+    atol = vec5(0.0)
+    for j in ti.static(range(5)):
+        atol[j] = rtol * atol_rel * ti.max(ti.abs(y[j]), ROS_SCALE_FLOOR[j])
+    fy = vec5(0.0)
+    J = mat5(0.0)
+    fresh = True              # f and J are evaluated at the top of the loop only (one inlined copy)
+    t = ti.cast(0.0, ti.f64)
+    h = ti.min(h, span)
+    nacc = 0
+    nrej = 0
+    flag = 0
+    while span - t > 1e-12 * span:
+        if fresh:
+            fy, J = rhs_and_jacobian(y, c)
+            fresh = False
+        last = h >= (span - t) * (1.0 - 1e-9)
+        hh = h
+        if last:
+            hh = span - t
+        ynew, err = ros4_step(y, fy, J, c, hh)
+        # error of the clipped solution: where both the 4th- and the 3rd-order state cross a bound (fbm
+        # below 0 or above 1 in the instability bands) the clipped states agree and the step is exact
+        yc = clip_state(ynew)
+        dc = yc - clip_state(ynew - err)
+        en = ti.cast(0.0, ti.f64)
+        bad = not finite(ynew)
+        for j in ti.static(range(5)):
+            sc = atol[j] + rtol * ti.max(ti.abs(y[j]), ti.abs(yc[j]))
+            en += (dc[j] / sc) ** 2
+            if ti.static(j < 4):
+                if ynew[j] < -sc:
+                    bad = True
+        en = ti.sqrt(en / 5.0)
+        if ti.math.isnan(en) or ti.math.isinf(en):
+            bad = True
+        fac = ti.cast(ROS_FAC_MAX, ti.f64)
+        if en > 0.0 and not bad:
+            fac = ti.min(ROS_FAC_MAX, ti.max(ROS_FAC_MIN, ROS_SAFETY / ti.sqrt(ti.sqrt(en))))
+        if not bad and en <= 1.0:
+            y = yc
+            t = span if last else t + hh
+            nacc += 1
+            fresh = True
+            h = ti.max(h, hh * fac) if last else hh * fac
+        else:
+            nrej += 1
+            h = hh * (ROS_FAC_MIN if bad else ti.min(fac, 1.0))
+            if nacc + nrej >= max_steps or h < 1e-12 * span:
+                flag = 8 * nacc + (FLAG_NONFINITE if bad else FLAG_STIFF)
+                break
+        if nacc + nrej >= max_steps and span - t > 1e-12 * span:
+            flag = 8 * nacc + FLAG_STIFF
+            break
+    return y, h, nacc, nrej, flag
+
+
 @ti.kernel
 def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
                      member: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     params: ti.types.ndarray(dtype=ti.f64, ndim=2), span: ti.f64,
+                     params: ti.types.ndarray(dtype=ti.f64, ndim=2), spans: ti.types.ndarray(dtype=ti.f64, ndim=1),
                      hstep: ti.types.ndarray(dtype=ti.f64, ndim=1), rtol: ti.f64, atol_rel: ti.f64,
-                     max_steps: ti.i32, flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     steps: ti.types.ndarray(dtype=ti.i32, ndim=2)):
-    """Advance every RVE by ``span`` days with the adaptive ROS4 scheme, in place.
+                     max_steps: ti.i32, out: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                     hout: ti.types.ndarray(dtype=ti.f64, ndim=2), flags: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                     steps: ti.types.ndarray(dtype=ti.i32, ndim=3)):
+    """Advance every RVE through consecutive segments of ``spans[s]`` days with the adaptive ROS4 scheme,
+    writing the state at the end of every segment (one launch for all the output times of a mechanics interval).
 
-    Each RVE starts with step ``min(hstep[i], span)`` and controls its own step size: a step is accepted when the
-    RMS over the five components of ``e_j / (atol_j + rtol·max(|y_j|, |y⁺_j|))`` is ≤ 1, where ``e`` is the
-    difference of the clipped 4th- and 3rd-order states (so a bound that both cross costs no step size) and
-    ``atol_j = rtol·atol_rel·max(|y_j(launch start)|, ROS_SCALE_FLOOR[j])``; a step whose state is non-finite or has a
-    cell density below ``−(atol_j + rtol·|y_j|)`` is rejected. After each accepted step fbm is clipped to
-    [0, 1] and the cells to ≥ 0 (as the fixed-substep schemes). ``hstep`` is part of the integrator's state: on
-    return it holds each RVE's next step (the last proposal, not cut to the end of the span), so consecutive
-    launches continue with the step size they reached; a launch is a pure function of (state, hstep).
+    In each segment each RVE starts with step ``min(h, span)`` and controls its own step size: a step is accepted
+    when the RMS over the five components of ``e_j / (atol_j + rtol·max(|y_j|, |y⁺_j|))`` is ≤ 1, where ``e`` is
+    the difference of the clipped 4th- and 3rd-order states (so a bound that both cross costs no step size) and
+    ``atol_j = rtol·atol_rel·max(|y_j(segment start)|, ROS_SCALE_FLOOR[j])``; a step whose state is non-finite or
+    has a cell density below ``−(atol_j + rtol·|y_j|)`` is rejected. After each accepted step fbm is clipped to
+    [0, 1] and the cells to ≥ 0 (as the fixed-substep schemes). The step size ``h`` is part of the integrator's
+    state: each segment starts from the last proposal of the previous one (not cut to its end), and ``hout``
+    returns it, so that a launch of S segments gives bit for bit the result of S launches of one segment.
 
     Args:
-        state: (n, 5) [OCp, OCa, OBp, OBa, fbm]; updated in place.
+        state: (n, 5) [OCp, OCa, OBp, OBa, fbm] at the start (read only; ``out[0]`` may alias it).
         mu, member, params: as :func:`advance`.
-        span: interval [day]; hstep: (n,) first trial step of each RVE [day], updated in place;
+        spans: (S,) segment lengths [day]; hstep: (n,) first trial step of each RVE [day].
         rtol, atol_rel: tolerances (see above).
-        max_steps: step budget (accepted + rejected) per RVE.
-        flags: (n,) int32 output: 0, or ``8·accepted + reason`` (FLAG_STIFF: the step budget ran out or the
-            step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite).
-        steps: (n, 2) int32 output: accepted and rejected steps of each RVE.
+        max_steps: step budget (accepted + rejected) per RVE and segment.
+        out: (S, n, 5) written: the state at the end of every segment.
+        hout: (S, n) written: each RVE's step proposal at the end of every segment.
+        flags: (S, n) int32 written: 0, or ``8·accepted + reason`` (FLAG_STIFF: the step budget ran out or the
+            step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite); an RVE that failed
+            stops there (its later segments keep the state it reached, with no steps).
+        steps: (S, n, 2) int32 written: accepted and rejected steps of each RVE in every segment.
     """
     ti.loop_config(block_dim=ti.static(block_dim()))
     for i in range(state.shape[0]):
         c, y = load_rve(state, mu, member, params, i)
-        atol = vec5(0.0)
-        for j in ti.static(range(5)):
-            atol[j] = rtol * atol_rel * ti.max(ti.abs(y[j]), ROS_SCALE_FLOOR[j])
-        fy = vec5(0.0)
-        J = mat5(0.0)
-        fresh = True              # f and J are evaluated at the top of the loop only (one inlined copy)
-        t = ti.cast(0.0, ti.f64)
-        h = ti.min(hstep[i], span)
-        nacc = 0
-        nrej = 0
-        flag = 0
-        while span - t > 1e-12 * span:
-            if fresh:
-                fy, J = rhs_and_jacobian(y, c)
-                fresh = False
-            last = h >= (span - t) * (1.0 - 1e-9)
-            hh = h
-            if last:
-                hh = span - t
-            ynew, err = ros4_step(y, fy, J, c, hh)
-            # error of the clipped solution: where both the 4th- and the 3rd-order state cross a bound (fbm
-            # below 0 or above 1 in the instability bands) the clipped states agree and the step is exact
-            yc = clip_state(ynew)
-            dc = yc - clip_state(ynew - err)
-            en = ti.cast(0.0, ti.f64)
-            bad = not finite(ynew)
+        h = hstep[i]
+        failed = False
+        for s in range(spans.shape[0]):
+            nacc = 0
+            nrej = 0
+            flag = 0
+            if not failed and spans[s] > 0.0:
+                y, h, nacc, nrej, flag = ros4_segment(y, c, spans[s], h, rtol, atol_rel, max_steps)
+                failed = flag != 0
             for j in ti.static(range(5)):
-                sc = atol[j] + rtol * ti.max(ti.abs(y[j]), ti.abs(yc[j]))
-                en += (dc[j] / sc) ** 2
-                if ti.static(j < 4):
-                    if ynew[j] < -sc:
-                        bad = True
-            en = ti.sqrt(en / 5.0)
-            if ti.math.isnan(en) or ti.math.isinf(en):
-                bad = True
-            fac = ti.cast(ROS_FAC_MAX, ti.f64)
-            if en > 0.0 and not bad:
-                fac = ti.min(ROS_FAC_MAX, ti.max(ROS_FAC_MIN, ROS_SAFETY / ti.sqrt(ti.sqrt(en))))
-            if not bad and en <= 1.0:
-                y = yc
-                t = span if last else t + hh
-                nacc += 1
-                fresh = True
-                h = ti.max(h, hh * fac) if last else hh * fac
-            else:
-                nrej += 1
-                h = hh * (ROS_FAC_MIN if bad else ti.min(fac, 1.0))
-                if nacc + nrej >= max_steps or h < 1e-12 * span:
-                    flag = 8 * nacc + (FLAG_NONFINITE if bad else FLAG_STIFF)
-                    break
-            if nacc + nrej >= max_steps and span - t > 1e-12 * span:
-                flag = 8 * nacc + FLAG_STIFF
-                break
-        for j in ti.static(range(5)):
-            state[i, j] = y[j]
-        flags[i] = flag
-        hstep[i] = h
-        steps[i, 0] = nacc
-        steps[i, 1] = nrej
+                out[s, i, j] = y[j]
+            hout[s, i] = h
+            flags[s, i] = flag
+            steps[s, i, 0] = nacc
+            steps[s, i, 1] = nrej
 
 
 @ti.kernel

@@ -21,6 +21,11 @@ CHUNK = 256
 #: Number of section moments returned by :func:`section_moments`.
 N_MOMENTS = 6
 
+#: On the CPU, sections of at most this many nodes (all members together) run the mechanics loops on one
+#: thread: a parallel loop's dispatch to Taichi's thread pool costs about 0.1 ms on the 2-vCPU benchmark VM,
+#: more than the work of a few thousand nodes (see docs/benchmarks.md).
+SERIAL_MAX_NODES = 32768
+
 mat3 = ti.types.matrix(3, 3, ti.f64)
 vec3 = ti.types.vector(3, ti.f64)
 
@@ -30,12 +35,35 @@ def n_chunks(n: int) -> int:
     return max(1, (int(n) + CHUNK - 1) // CHUNK)
 
 
+def serial_for(n_nodes: int) -> bool:
+    """Whether the mechanics kernels should run serially for ``n_nodes`` (K·n) nodes on the active arch."""
+    from taichi_bone import runtime
+    on_cpu = not (runtime.is_initialised() and runtime.current().arch == "cuda")
+    return bool(on_cpu and n_nodes <= SERIAL_MAX_NODES)
+
+
 @ti.func
 def _load_block(blocks: ti.template(), b: ti.i32) -> mat3:
     m = mat3(0.0)
     for i, j in ti.static(ti.ndrange(3, 3)):
         m[i, j] = blocks[b, i, j]
     return m
+
+
+@ti.func
+def _mori_tanaka(f, blocks: ti.template()):
+    """First Mandel column of C_tissue and the SED coefficient W at bone fraction f (MODEL_SPEC §7)."""
+    c_bm = _load_block(blocks, 0)
+    c_vas = _load_block(blocks, 1)
+    P = _load_block(blocks, 2)
+    I3 = ti.Matrix.identity(ti.f64, 3)
+    fv = 1.0 - f
+    A_inf = (I3 + P @ (c_vas - c_bm)).inverse()      # A_vas^∞ = [I + P:(c_vas − c_bm)]⁻¹
+    A_bm = (fv * A_inf + f * I3).inverse()            # A_bm = [f_vas A_vas^∞ + f_bm I]⁻¹
+    a = vec3(A_bm[0, 0], A_bm[1, 0], A_bm[2, 0])       # ε_bm = A_bm[:, 1] ε_xx (uniaxial strain)
+    ca = c_bm @ a
+    col = f * ca + fv * (c_vas @ (A_inf @ a))          # C[:, 1] = f_bm c_bm A_bm e1 + f_vas c_vas A_vas e1
+    return col, 0.5 * a.dot(ca)                        # W = ½ aᵀ c_bm a   [P eq. micro-sed]
 
 
 @ti.kernel
@@ -53,21 +81,34 @@ def homogenise(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
             ``Ψ_micro = W ε_xx²``.
     """
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
-        c_bm = _load_block(blocks, 0)
-        c_vas = _load_block(blocks, 1)
-        P = _load_block(blocks, 2)
-        I3 = ti.Matrix.identity(ti.f64, 3)
-        f = fbm[k, i]
-        fv = 1.0 - f
-        A_inf = (I3 + P @ (c_vas - c_bm)).inverse()      # A_vas^∞ = [I + P:(c_vas − c_bm)]⁻¹
-        A_bm = (fv * A_inf + f * I3).inverse()            # A_bm = [f_vas A_vas^∞ + f_bm I]⁻¹
-        a = vec3(A_bm[0, 0], A_bm[1, 0], A_bm[2, 0])       # ε_bm = A_bm[:, 1] ε_xx (uniaxial strain)
-        ca = c_bm @ a
-        col = f * ca + fv * (c_vas @ (A_inf @ a))          # C[:, 1] = f_bm c_bm A_bm e1 + f_vas c_vas A_vas e1
-        out[0, k, i] = col[0]
-        out[1, k, i] = col[1]
-        out[2, k, i] = col[2]
-        out[3, k, i] = 0.5 * a.dot(ca)                     # W = ½ aᵀ c_bm a   [P eq. micro-sed]
+        col, W = _mori_tanaka(fbm[k, i], blocks)
+        for q in ti.static(range(3)):
+            out[q, k, i] = col[q]
+        out[3, k, i] = W
+
+
+@ti.func
+def _chunk_sum(E: ti.template(), y: ti.template(), z: ti.template(), k, c, y0, z0, partial: ti.template()):
+    """``partial[k, c] =`` the serial f64 sum of ``E·(1, y', z', y'², z'², y'z')`` over chunk c of member k."""
+    s = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
+    for i in range(c * CHUNK, ti.min((c + 1) * CHUNK, E.shape[1])):   # serial within the chunk
+        e = E[k, i]
+        yy = y[i] - y0
+        zz = z[i] - z0
+        s += ti.Vector([e, e * yy, e * zz, e * yy * yy, e * zz * zz, e * yy * zz], dt=ti.f64)
+    for q in ti.static(range(N_MOMENTS)):
+        partial[k, c, q] = s[q]
+
+
+@ti.func
+def _add_chunks(partial: ti.template(), k, dA, out: ti.template()):
+    """``out[k] =`` member k's chunk sums added serially in chunk order, times ΔA."""
+    t = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
+    for c in range(partial.shape[1]):                           # serial over chunks, in order
+        for q in ti.static(range(N_MOMENTS)):
+            t[q] += partial[k, c, q]
+    for q in ti.static(range(N_MOMENTS)):
+        out[k, q] = t[q] * dA
 
 
 @ti.kernel
@@ -92,25 +133,54 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
         partial: (K, n_chunks(n), 6) scratch buffer for the chunk sums.
         out: (K, 6) written.
     """
-    n = E.shape[1]
     for k, c in ti.ndrange(E.shape[0], partial.shape[1]):
-        s = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
-        y0 = origin[k, 0]
-        z0 = origin[k, 1]
-        for i in range(c * CHUNK, ti.min((c + 1) * CHUNK, n)):   # serial within the chunk
-            e = E[k, i]
-            yy = y[i] - y0
-            zz = z[i] - z0
-            s += ti.Vector([e, e * yy, e * zz, e * yy * yy, e * zz * zz, e * yy * zz], dt=ti.f64)
-        for q in ti.static(range(N_MOMENTS)):
-            partial[k, c, q] = s[q]
+        _chunk_sum(E, y, z, k, c, origin[k, 0], origin[k, 1], partial)
     for k in range(E.shape[0]):
-        t = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
-        for c in range(partial.shape[1]):                           # serial over chunks, in order
-            for q in ti.static(range(N_MOMENTS)):
-                t[q] += partial[k, c, q]
-        for q in ti.static(range(N_MOMENTS)):
-            out[k, q] = t[q] * dA
+        _add_chunks(partial, k, dA, out)
+
+
+@ti.kernel
+def section_constants(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                      blocks: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                      y: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                      z: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                      dA: ti.f64, pa_per_gpa: ti.f64,
+                      hom: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                      E: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                      partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                      m0: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                      m2: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                      serial: ti.template()):
+    """Steps 1-2 of MODEL_SPEC §8 in one launch: :func:`homogenise`, then :func:`section_moments` about the
+    origin and about the normal-force centre ``(m0[k, 1]/m0[k, 0], m0[k, 2]/m0[k, 0])``.
+
+    Args:
+        fbm, blocks, hom: as :func:`homogenise` (``hom`` is its ``out``, in GPa).
+        y, z, dA, partial: as :func:`section_moments` (m, m²).
+        pa_per_gpa: 1e9; E: (K, n) written: the modulus C1111 in Pa that the moments weight.
+        m0, m2: (K, 6) written: the moments about the origin and about the normal-force centre.
+        serial: run every loop on one thread (small sections on the CPU, where a parallel loop's dispatch costs
+            more than its work; see :func:`serial_below`).
+    """
+    ti.loop_config(serialize=serial)
+    for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
+        col, W = _mori_tanaka(fbm[k, i], blocks)
+        for q in ti.static(range(3)):
+            hom[q, k, i] = col[q]
+        hom[3, k, i] = W
+        E[k, i] = pa_per_gpa * col[0]
+    ti.loop_config(serialize=serial)
+    for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):
+        _chunk_sum(E, y, z, k, c, 0.0, 0.0, partial)
+    ti.loop_config(serialize=serial)
+    for k in range(fbm.shape[0]):
+        _add_chunks(partial, k, dA, m0)
+    ti.loop_config(serialize=serial)
+    for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):                  # about the normal-force centre
+        _chunk_sum(E, y, z, k, c, m0[k, 1] / m0[k, 0], m0[k, 2] / m0[k, 0], partial)
+    ti.loop_config(serialize=serial)
+    for k in range(fbm.shape[0]):
+        _add_chunks(partial, k, dA, m2)
 
 
 @ti.kernel
@@ -119,7 +189,7 @@ def strain_energy(C1111: ti.types.ndarray(dtype=ti.f64, ndim=2),
                   y: ti.types.ndarray(dtype=ti.f64, ndim=1),
                   z: ti.types.ndarray(dtype=ti.f64, ndim=1),
                   sol: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+                  out: ti.types.ndarray(dtype=ti.f64, ndim=3), serial: ti.template()):
     """Tissue strain, stress and strain energy densities per node (MODEL_SPEC §8 step 4, §7).
 
     Args:
@@ -128,7 +198,9 @@ def strain_energy(C1111: ti.types.ndarray(dtype=ti.f64, ndim=2),
         y, z: (n,) fixed node coordinates (m).
         sol: (K, 5) per member ``(ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``.
         out: (4, K, n) written: ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
+        serial: one thread (as :func:`section_constants`).
     """
+    ti.loop_config(serialize=serial)
     for k, i in ti.ndrange(C1111.shape[0], C1111.shape[1]):
         yy = y[i] - sol[k, 3]
         zz = z[i] - sol[k, 4]

@@ -229,22 +229,23 @@ def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsPara
     f, y, z, area = _check_nodes(fbm, y_mm, z_mm, area_mm2, batch=True)
     K, n = f.shape
     N, M_y, M_z = _load_vectors(loads, load_factor, K)
-    hom = np.empty((4, K, n))
-    km.homogenise(f, micromechanics.normal_blocks(micro), hom)
-    C1111, W = hom[0].copy(), hom[3].copy()
-    E = np.ascontiguousarray(units.gpa_to_pa(C1111))
+    serial = km.serial_for(K * n)
     y_m, z_m = units.mm_to_m(y), units.mm_to_m(z)
     dA = area / units.MM_PER_M ** 2
+    hom = np.empty((4, K, n))
+    E = np.empty((K, n))                       # C1111 in Pa
     partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))
     m0 = np.empty((K, km.N_MOMENTS))
-    km.section_moments(E, y_m, z_m, np.zeros((K, 2)), dA, partial, m0)
-    nc = np.ascontiguousarray(np.stack([m0[:, 1] / m0[:, 0], m0[:, 2] / m0[:, 0]], axis=1))
     m2 = np.empty((K, km.N_MOMENTS))
-    km.section_moments(E, y_m, z_m, nc, dA, partial, m2)
+    # steps 1-2: homogenisation and the moments about the origin and about the normal-force centre, one launch
+    km.section_constants(f, micromechanics.normal_blocks(micro), y_m, z_m, dA, units.PA_PER_GPA, hom, E,
+                         partial, m0, m2, serial)
+    C1111, W = hom[0], hom[3]
+    nc = np.ascontiguousarray(np.stack([m0[:, 1] / m0[:, 0], m0[:, 2] / m0[:, 0]], axis=1))
     eps1, k2, k3 = _solve_system(m0, m2, N, M_y, M_z)
     sol = np.ascontiguousarray(np.stack([eps1, k2, k3, nc[:, 0], nc[:, 1]], axis=1))
     fields = np.empty((4, K, n))
-    km.strain_energy(C1111, W, y_m, z_m, sol, fields)
+    km.strain_energy(C1111, W, y_m, z_m, sol, fields, serial)
     return _assemble(m0, m2, nc, (N, M_y, M_z), (eps1, k2, k3), C1111, W, fields)
 
 

@@ -347,15 +347,16 @@ def _time_adaptive(state0, prm, span, rtol=1e-6, repeats=3):
     n = state0.shape[0]
     mu = np.zeros(n)
     mem = np.zeros(n, dtype=np.int32)
-    flags = np.zeros(n, dtype=np.int32)
-    steps = np.zeros((n, 2), dtype=np.int32)
+    flags = np.zeros((1, n), dtype=np.int32)
+    steps = np.zeros((1, n, 2), dtype=np.int32)
+    hout = np.empty((1, n))
     times = []
     for _ in range(repeats):
         y = state0.copy()
         _sync()
         t0 = time.perf_counter()
-        K.advance_adaptive(y, mu, mem, prm, float(span), np.full(n, 0.25), rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
-                           flags, steps)
+        K.advance_adaptive(y, mu, mem, prm, np.array([float(span)]), np.full(n, 0.25), rtol, ATOL_REL,
+                           MAX_ADAPTIVE_STEPS, y[None], hout, flags, steps)
         _sync()
         times.append(time.perf_counter() - t0)
     if np.any(flags):

@@ -118,14 +118,15 @@ def check_tolerance(rtol: float) -> float:
     return float(rtol)
 
 
-def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int):
+def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int, segment: tuple[int, int] = (0, 1)):
     bad = np.flatnonzero(flags)
+    where = f" of output span {segment[0] + 1} of {segment[1]}" if segment[1] > 1 else ""
     first = bad[np.argmin(flags[bad] >> 3)]
     k, reason = int(flags[first] >> 3), int(flags[first] & 7)
     if scheme in ADAPTIVE_SCHEMES:
         why = ("the state became non-finite at every trial step size" if reason & FLAG_NONFINITE
                else f"the step budget ({nsteps}) ran out or the step size fell below 1e-12 of the interval")
-        raise UnstableStep(f"adaptive scheme {scheme!r} failed after {k} accepted steps in RVE {first} "
+        raise UnstableStep(f"adaptive scheme {scheme!r} failed after {k} accepted steps{where} in RVE {first} "
                            f"({bad.size} RVE(s) affected): {why}; check the parameters and the stimulus mu, "
                            "or loosen numerics.rtol.")
     why = []
@@ -138,7 +139,7 @@ def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int):
     fix = ("use the default scheme 'ros4' or 'mprk22', or reduce dt to <= 0.25 day" if scheme == "rk4"
            else "reduce dt, and check the parameters and the stimulus mu")
     raise UnstableStep(f"unstable cell substep with scheme {scheme!r} at dt = {dt:.6g} day: {'; '.join(why)} "
-                       f"at substep {k + 1} of {nsteps} (t = {k * dt:.6g} days into the interval) in RVE {first} "
+                       f"at substep {k + 1} of {nsteps}{where} (t = {k * dt:.6g} days into the span) in RVE {first} "
                        f"({bad.size} RVE(s) affected); {fix}.")
 
 
@@ -152,7 +153,8 @@ class CellIntegrator:
 
     Taichi must be initialised (:func:`taichi_bone.runtime.init`) before :meth:`advance` is called.
     After each call, ``last_steps`` holds the steps of every RVE, ``(n, 2)``: accepted and rejected steps (for
-    the fixed-substep schemes the number of substeps and 0).
+    the fixed-substep schemes the number of substeps and 0). :meth:`advance_segments` advances through several
+    output times in one launch.
     """
 
     def __init__(self, params_matrix, scheme: str = "ros4", rtol: float = DEFAULT_RTOL):
@@ -186,38 +188,67 @@ class CellIntegrator:
             UnstableStep: a substep left the stability region (message names the substep and the fix).
         """
         y, m, mem, _ = _check_inputs(state, mu, member, self.params)
-        nsteps, dt_eff = substeps_for(float(t_span_days), float(dt))
         if out is None:
             out = y.copy() if y is state else y
-        else:
-            if not (isinstance(out, np.ndarray) and out.shape == y.shape and out.dtype == np.float64
-                    and out.flags.c_contiguous):
-                raise BadInput(f"out must be a C-contiguous float64 array of shape {y.shape}.")
-            if out is not y:
-                np.copyto(out, y)
-        flags = np.zeros(y.shape[0], dtype=np.int32)
-        if self.adaptive:
-            steps = np.zeros((y.shape[0], 2), dtype=np.int32)
-            if hstep is None:
-                hstep = np.full(y.shape[0], float(dt))
-            elif not (isinstance(hstep, np.ndarray) and hstep.shape == (y.shape[0],) and hstep.dtype == np.float64
-                      and hstep.flags.c_contiguous and np.all(np.isfinite(hstep)) and np.all(hstep > 0)):
-                raise BadInput(f"hstep must be a C-contiguous float64 array of shape ({y.shape[0]},) with finite "
-                               "positive steps [day]; start from numpy.full(n, numerics.dt_day).")
-            if nsteps > 0 and y.shape[0] > 0:
-                K.advance_adaptive(out, m, mem, self.params, float(t_span_days), hstep, self.rtol, ATOL_REL,
-                                   MAX_ADAPTIVE_STEPS, flags, steps)
-            nsteps = MAX_ADAPTIVE_STEPS
-        else:
-            steps = np.zeros((y.shape[0], 2), dtype=np.int32)
-            steps[:, 0] = nsteps
-            if nsteps > 0 and y.shape[0] > 0:
-                K.advance(out, m, mem, self.params, nsteps, dt_eff, self.code, flags)
-        self.last_flags = flags
-        self.last_steps = steps
-        if np.any(flags):
-            _raise_unstable(flags, self.scheme, dt_eff, nsteps)
+        elif not (isinstance(out, np.ndarray) and out.shape == y.shape and out.dtype == np.float64
+                  and out.flags.c_contiguous):
+            raise BadInput(f"out must be a C-contiguous float64 array of shape {y.shape}.")
+        self._run(y, m, mem, [t_span_days], dt, out[None], hstep)
         return out
+
+    def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None) -> np.ndarray:
+        """Advance ``state`` through consecutive spans (days) in one launch, with μ frozen, and return the state at
+        the end of every span, ``(S, n, 5)``: the output times of one mechanics interval. The result equals S
+        calls of :meth:`advance` (bit for bit, ``hstep`` carried between them); ``last_steps`` sums the steps
+        over the spans and ``last_segment_steps`` ``(S, n, 2)`` keeps them per span, ``last_hsteps`` ``(S, n)``
+        the step proposal of every RVE at the end of every span (``ros4``; ``dt`` for the fixed schemes).
+
+        Arguments as :meth:`advance`; ``state`` is not modified.
+        """
+        y, m, mem, _ = _check_inputs(state, mu, member, self.params)
+        spans = [float(s) for s in np.atleast_1d(np.asarray(spans_days, dtype=np.float64))]
+        out = np.empty((len(spans),) + y.shape)
+        self._run(y, m, mem, spans, dt, out, hstep)
+        return out
+
+    def _run(self, y, m, mem, spans, dt, out, hstep):
+        S, n = out.shape[0], y.shape[0]
+        plan = [substeps_for(s, float(dt)) for s in spans]          # validates every span and dt
+        flags = np.zeros((S, n), dtype=np.int32)
+        steps = np.zeros((S, n, 2), dtype=np.int32)
+        if self.adaptive:
+            if hstep is None:
+                hstep = np.full(n, float(dt))
+            elif not (isinstance(hstep, np.ndarray) and hstep.shape == (n,) and hstep.dtype == np.float64
+                      and hstep.flags.c_contiguous and np.all(np.isfinite(hstep)) and np.all(hstep > 0)):
+                raise BadInput(f"hstep must be a C-contiguous float64 array of shape ({n},) with finite "
+                               "positive steps [day]; start from numpy.full(n, numerics.dt_day).")
+            hout = np.empty((S, n))
+            if n > 0:
+                K.advance_adaptive(y, m, mem, self.params, np.asarray(spans, dtype=np.float64), hstep, self.rtol,
+                                   ATOL_REL, MAX_ADAPTIVE_STEPS, out, hout, flags, steps)
+                hstep[:] = hout[-1]
+            else:
+                out[:] = y
+            self.last_hsteps = hout
+        else:
+            prev = y
+            for s, (nsteps, dt_eff) in enumerate(plan):
+                if out[s].ctypes.data != prev.ctypes.data:     # in place when out aliases the input
+                    np.copyto(out[s], prev)
+                steps[s, :, 0] = nsteps
+                if nsteps > 0 and n > 0:
+                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s])
+                prev = out[s]
+            self.last_hsteps = np.full((S, n), float(dt))
+        self.last_segment_steps = steps
+        self.last_steps = steps.sum(axis=0, dtype=np.int32) if S > 1 else steps[0]
+        self.last_flags = flags.max(axis=0) if S > 1 else flags[0]
+        for s in range(S):
+            if np.any(flags[s]):
+                nsteps, dt_eff = plan[s]
+                _raise_unstable(flags[s], self.scheme, dt_eff, MAX_ADAPTIVE_STEPS if self.adaptive else nsteps,
+                                segment=(s, S))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -8,9 +8,13 @@ re-initialise with different settings and is a no-op with the same ones.
 from __future__ import annotations
 
 import os
+import sys
+import threading
 import warnings
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+
+import numpy as np
 
 from .errors import BadInput
 
@@ -28,6 +32,7 @@ class RuntimeInfo:
     threads: int | None
     debug: bool
     taichi_version: str
+    pinned_cpus: tuple = ()   # CPU of each Taichi worker thread when they were pinned (:func:`pin_cpu_workers`)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -65,8 +70,77 @@ def _import_taichi():
     return ti
 
 
+def _thread_cpu_ns() -> dict[int, int]:
+    """CPU time (ns) of every thread of this process, from /proc/self/task/*/schedstat."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                out[int(tid)] = int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
+
+
+def pin_cpu_workers(n_workers: int) -> tuple:
+    """Pin each of Taichi's CPU worker threads to its own CPU (Linux); returns the CPUs, or () when not pinned.
+
+    Why: a kernel launch wakes Taichi's thread pool, and Linux often queues the second worker behind the first on
+    one CPU (a thread that ran within the last 0.5 ms is "cache hot" and not pulled by the idle CPU). For launches
+    of a few milliseconds, the 0.8 mm section's, that worker then starts only when the first has taken all the
+    work: measured on the 2-vCPU benchmark VM, the later worker started 0.9-2.0 ms into a 1-5 ms launch unpinned
+    and 0.05-0.07 ms pinned (a C model of the pool), and the 40-year 0.8 mm run took 95-100 ms pinned against
+    108-130 ms unpinned (docs/benchmarks.md). Long launches are unaffected.
+
+    The workers are found as the threads that burn CPU while a calibration kernel runs (Taichi does not name
+    them). Nothing is pinned unless exactly ``n_workers`` are found and the process may use at least that many
+    CPUs; results do not depend on it.
+    """
+    if not sys.platform.startswith("linux") or n_workers < 2:
+        return ()
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < n_workers:
+        return ()
+    from taichi_bone.kernels.probe import spin
+
+    a = np.ones(8 * n_workers)
+    spin(a, 1)                                           # compile outside the measurement
+    before = _thread_cpu_ns()
+    for _ in range(4):                                   # back-to-back launches: every worker takes part
+        spin(a, 200_000)
+    after = _thread_cpu_ns()
+    main = threading.get_native_id()
+    used = {t: after[t] - before.get(t, 0) for t in after if t != main}
+    top = max(used.values(), default=0)
+    workers = sorted(t for t, v in used.items() if top > 0 and v > 0.25 * top)
+    if len(workers) != n_workers:
+        return ()
+    try:
+        for tid, cpu in zip(workers, cpus):
+            os.sched_setaffinity(tid, {cpu})
+    except OSError:
+        return ()
+    return tuple(cpus[:n_workers])
+
+
+def _pin_policy(threads: int | None, pin: bool | None) -> int:
+    """Number of workers to pin (0: none). Default: pin when the pool spans every CPU this process may use (one
+    run owns the machine); a pool limited by ``threads`` (several processes per machine) is left to the OS.
+    ``TAICHI_BONE_PIN_THREADS=0`` or ``1`` overrides the default."""
+    n_cpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    n = n_cpu if threads is None else int(threads)
+    env = os.environ.get("TAICHI_BONE_PIN_THREADS")
+    if pin is None and env is not None:
+        if env not in ("0", "1"):
+            raise BadInput(f"TAICHI_BONE_PIN_THREADS must be 0 or 1, got {env!r}")
+        pin = env == "1"
+    if pin is None:
+        pin = n == n_cpu
+    return n if pin and n <= n_cpu else 0
+
+
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, debug: bool = False,
-         offline_cache: bool = True) -> RuntimeInfo:
+         offline_cache: bool = True, pin_threads: bool | None = None) -> RuntimeInfo:
     """Initialise Taichi once for this process.
 
     Args:
@@ -76,6 +150,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         threads: CPU threads (``None``: all cores).
         debug: bounds-checked field access (slow).
         offline_cache: reuse compiled kernels between processes.
+        pin_threads: pin Taichi's CPU worker threads one per CPU (:func:`pin_cpu_workers`); ``None``: when the
+            pool spans every CPU the process may use (``TAICHI_BONE_PIN_THREADS=0/1`` overrides).
 
     Returns:
         The :class:`RuntimeInfo` of the running backend.
@@ -120,8 +196,10 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         else:
             ti.init(arch=ti.cpu, **kwargs)
     ver = ti.__version__
+    pinned = pin_cpu_workers(_pin_policy(threads, pin_threads)) if actual == "cpu" else ()
     _current = RuntimeInfo(arch=actual, requested_arch=arch, precision=precision, threads=threads, debug=debug,
-                           taichi_version=".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver))
+                           taichi_version=".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver),
+                           pinned_cpus=pinned)
     return _current
 
 

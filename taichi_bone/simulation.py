@@ -246,50 +246,81 @@ class Simulation:
             start_day: resume from this time (state, mu and psi0 must have been restored by the caller).
         """
         t_wall = time.perf_counter()
-        events = self.event_times(extra_times)
+        events = [float(t) for t in self.event_times(extra_times) if t >= start_day - 1e-9]
         mech = [set(np.round(self.mechanics_times(k), 9).tolist()) for k in range(self.K)]
+        mech_any = set().union(*mech)
         times, areas, snaps = [], [], []
-        compile_s = 0.0
-        for t in events:
-            if t < start_day - 1e-9:
-                continue
-            if t > self.t_day + 1e-9:
-                span = t - self.t_day
+        compile_s = None
+        i = 0
+        while i < len(events):
+            if events[i] > self.t_day + 1e-9:
+                # one launch up to the next mechanics update (of any member), through every output time before it
+                j = i
+                while j < len(events) - 1 and round(events[j], 9) not in mech_any and j - i + 1 < self._max_spans():
+                    j += 1
+                window = events[i:j + 1]
                 t0 = time.perf_counter()
-                flat = self.state.reshape(-1, 5)   # a view: the kernel updates self.state in place
-                integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
-                integ.advance(flat, self.mu.reshape(-1), self.member_index, span, self.dt_day, out=flat,
-                              hstep=self.hstep)
-                # steps of the slowest RVE (the critical path; the substeps of a fixed scheme) and of all RVEs
-                accepted = integ.last_steps[:, 0]
-                if self.n_substeps_done == 0:
+                states, hsteps = self._advance_to(window)
+                if compile_s is None:
                     compile_s = time.perf_counter() - t0  # first launch includes the JIT compilation
-                self.n_substeps_done += int(accepted.max()) if accepted.size else 0
-                self.rve_steps_done += int(accepted.sum())
-                self.t_day = float(t)
-            updated = False
-            if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
-                for k in range(self.K):
-                    if round(float(t), 9) in mech[k] and not (t == start_day and start_day > 0):
-                        self.update_mechanics(k)
-                        updated = True
-            if t == start_day and start_day > 0:
-                # resumed: refresh the diagnostic beam fields without changing the restored frozen stimulus
-                self._last_beam = [self._beam(k, self.scenario.load_at(t)) for k in range(self.K)]
-            snap = self.snapshot(updated)
-            times.append(t)
-            areas.append(snap.series["bone_area_mm2"])
-            if on_snapshot is not None:
-                on_snapshot(snap)
-            if keep_fields:
-                snaps.append(snap)
-            if progress is not None:
-                progress(float(t), self.scenario.duration_days)
+            else:
+                window, states, hsteps = events[i:i + 1], None, None
+            for s, t in enumerate(window):
+                if states is not None:
+                    self.state.reshape(-1, 5)[:] = states[s]
+                    self.hstep[:] = hsteps[s]
+                    self.t_day = t
+                snap = self._event(t, mech, start_day)
+                times.append(t)
+                areas.append(snap.series["bone_area_mm2"])
+                if on_snapshot is not None:
+                    on_snapshot(snap)
+                if keep_fields:
+                    snaps.append(snap)
+                if progress is not None:
+                    progress(t, self.scenario.duration_days)
+            i += len(window)
+        compile_s = compile_s or 0.0
         return RunRecord(times_day=np.asarray(times), bone_area_mm2=np.stack(areas, axis=1), labels=self.labels,
                          snapshots=snaps, wall_s=time.perf_counter() - t_wall, compile_s=compile_s,
                          n_rve=self.K * self.n, n_substeps=self.n_substeps_done,
                          rve_steps=self.rve_steps_done,
                          n_unstable_start=self.n_unstable_start())
+
+    #: the output states of one launch are held in memory: at most this many bytes (more output times per mechanics
+    #: interval are split over several launches)
+    MAX_LAUNCH_OUTPUT_BYTES = 1 << 27
+
+    def _max_spans(self) -> int:
+        return max(1, self.MAX_LAUNCH_OUTPUT_BYTES // (self.K * self.n * 5 * 8))
+
+    def _advance_to(self, window: Sequence[float]):
+        """Advance every RVE from ``t_day`` through the output times ``window`` in one integrator launch (μ and the
+        parameters frozen): the states ``(S, K·n, 5)`` and step sizes ``(S, K·n)`` at those times."""
+        spans = np.diff(np.concatenate([[self.t_day], window]))
+        integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
+        hstep = self.hstep.copy()
+        states = integ.advance_segments(self.state.reshape(-1, 5), self.mu.reshape(-1), self.member_index, spans,
+                                        self.dt_day, hstep=hstep)
+        # steps of the slowest RVE in each output span (the critical path; the substeps of a fixed scheme) and of all
+        accepted = integ.last_segment_steps[:, :, 0]
+        if accepted.size:
+            self.n_substeps_done += int(accepted.max(axis=1).sum())
+            self.rve_steps_done += int(accepted.sum())
+        return states, (integ.last_hsteps if integ.adaptive else np.broadcast_to(self.hstep, states.shape[:2]))
+
+    def _event(self, t: float, mech: list, start_day: float) -> Snapshot:
+        """At an output or mechanics time: update the mechanics of the members due, then the snapshot."""
+        updated = False
+        if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
+            for k in range(self.K):
+                if round(float(t), 9) in mech[k] and not (t == start_day and start_day > 0):
+                    self.update_mechanics(k)
+                    updated = True
+        if t == start_day and start_day > 0:
+            # resumed: refresh the diagnostic beam fields without changing the restored frozen stimulus
+            self._last_beam = [self._beam(k, self.scenario.load_at(t)) for k in range(self.K)]
+        return self.snapshot(updated)
 
     def restore(self, t_day: float, fields: dict) -> None:
         """Restore the state of a written snapshot (resume). ``fields`` holds (K, n) node arrays."""

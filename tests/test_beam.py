@@ -239,6 +239,30 @@ def test_reductions_bitwise_reproducible():
         assert again.psi_tissue_GPa.tobytes() == ref.psi_tissue_GPa.tobytes()
 
 
+def test_serial_and_parallel_mechanics_loops_agree_bitwise(monkeypatch):
+    """Small sections run the mechanics kernels on one thread (SERIAL_MAX_NODES); the fixed chunk order makes the
+    result independent of that choice, bit for bit."""
+    from taichi_bone.kernels import mechanics as km
+
+    rng = np.random.default_rng(5)
+    n = 5 * km.CHUNK + 3
+    y, z, f = rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), rng.uniform(0, 1, n)
+    assert km.serial_for(n) == (km.SERIAL_MAX_NODES >= n and not _on_cuda())
+    monkeypatch.setattr(km, "SERIAL_MAX_NODES", 10 ** 9)
+    serial = beam.solve_beam(f, y, z, DA, MICRO, LOADS)
+    monkeypatch.setattr(km, "SERIAL_MAX_NODES", 0)
+    assert not km.serial_for(n)
+    parallel = beam.solve_beam(f, y, z, DA, MICRO, LOADS)
+    assert serial.to_json_dict() == parallel.to_json_dict()
+    for k in ("C1111_GPa", "W_micro_GPa", "psi_tissue_GPa", "psi_micro_GPa"):
+        assert getattr(serial, k).tobytes() == getattr(parallel, k).tobytes(), k
+
+
+def _on_cuda() -> bool:
+    from taichi_bone import runtime
+    return runtime.current().arch == "cuda"
+
+
 def test_reduction_order_is_fixed_chunks():
     """The kernel sums each fixed chunk serially, then the chunks serially: emulate that order in Python."""
     from taichi_bone.kernels import mechanics as km

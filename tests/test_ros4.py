@@ -161,3 +161,25 @@ def test_step_size_carries_over_between_launches():
     np.testing.assert_allclose(z[:, 4], y[:, 4], rtol=1e-6)   # the same solution within the tolerance
     with pytest.raises(BadInput, match="hstep"):
         integ.advance(y0, mu, 0, YEAR, 0.25, hstep=np.zeros(3))
+
+
+@pytest.mark.parametrize("scheme", ["ros4", "mprk22"])
+def test_one_launch_through_several_output_times_equals_one_launch_each(scheme):
+    """advance_segments (one launch per mechanics interval, states at every output time) is bit for bit the
+    sequence of advance calls with the step size carried, including a zero-length span."""
+    prm, mu, _ = CASES["paper disuse 6 mo"]
+    y0 = cells.steady_state(np.array([0.002, 0.3, 0.6, 0.9, 0.99]), prm)
+    spans = [30.0, 0.0, 91.3125, 365.25]
+    integ = CellIntegrator(prm, scheme)
+    h = np.full(5, 0.25)
+    out = integ.advance_segments(y0, mu, 0, spans, 0.25, hstep=h)
+    seg_steps = integ.last_segment_steps.copy()
+    assert out.shape == (4, 5, 5) and integ.last_hsteps.shape == (4, 5)
+    hs = np.full(5, 0.25)
+    y = y0.copy()
+    for s, span in enumerate(spans):
+        y = integ.advance(y, mu, 0, span, 0.25, hstep=hs)
+        assert np.array_equal(out[s], y), s
+        assert np.array_equal(seg_steps[s], integ.last_steps), s
+    assert np.array_equal(h, hs)
+    assert seg_steps[1].sum() == 0                       # the empty span takes no step

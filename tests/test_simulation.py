@@ -198,3 +198,30 @@ def test_auto_calibration_method_is_brent_on_the_cpu(young, paper):
     assert r.method == "sequential" and abs(r.achieved - 0.01) < 1e-3
     with pytest.raises(BadInput, match="auto"):
         calibration.calibrate_pth(young, paper, method="newton")
+
+
+def test_one_launch_per_mechanics_interval_equals_one_launch_per_output(young, paper, monkeypatch):
+    """The loop advances through all output times of a mechanics interval in one launch; capping the launch
+    output (one output time per launch, as before) must give bit for bit the same run."""
+    from taichi_bone.integrators import CellIntegrator
+
+    launches = []
+    real = CellIntegrator.advance_segments
+
+    def counted(self, *args, **kwargs):
+        launches.append(len(args[3]))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(CellIntegrator, "advance_segments", counted)
+    p = paper.with_values(stimulus={"kind": "micro"})
+    scen = scenarios.osteoporosis(6.0)
+    a = Simulation(young, [p], scen).run(keep_fields=True)
+    assert launches == [2, 2, 2]                  # dt_mech 730 d, yearly outputs
+    monkeypatch.setattr(Simulation, "MAX_LAUNCH_OUTPUT_BYTES", 1)
+    b = Simulation(young, [p], scen).run(keep_fields=True)
+    assert launches[3:] == [1] * 6
+    assert np.array_equal(a.times_day, b.times_day) and np.array_equal(a.bone_area_mm2, b.bone_area_mm2)
+    for sa, sb in zip(a.snapshots, b.snapshots):
+        for key in ("fbm", "OBa_pM", "h_day", "mu"):
+            assert np.array_equal(sa.fields[key], sb.fields[key]), (sa.time_day, key)
+    assert (a.n_substeps, a.rve_steps) == (b.n_substeps, b.rve_steps)
