@@ -110,7 +110,7 @@ def _env() -> dict:
     info = runtime.current()
     threads = info.threads if info.threads is not None else (os.cpu_count() or 1)
     return {"arch": info.arch, "precision": info.precision, "threads": int(threads),
-            "taichi": info.taichi_version}
+            "taichi": info.taichi_version, "pinned_cpus": list(info.pinned_cpus)}
 
 
 def _row(env: dict, commit: str, group: str, case: str, *, n_rve: int | None, spacing_mm: float | None,
@@ -254,7 +254,10 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
     """The same scenario (40 years) on every grid; cost per RVE-year and integration steps per RVE-year."""
     spacings = (0.8, 0.4) if quick else (0.8, 0.4, 0.2, 0.1)
     years = 0.5 if quick else 40.0
-    _osteoporosis_run(0.8, 10.0 / _DAYS_PER_YEAR)   # warm-up: compile every kernel outside the timed runs
+    # warm-up: compile every kernel outside the timed runs, on the smallest and the largest grid (the mechanics
+    # kernels compile a serial variant for small sections and a parallel one for large; SERIAL_MAX_NODES)
+    for s in (spacings[0], spacings[-1]):
+        _osteoporosis_run(s, 10.0 / _DAYS_PER_YEAR)
     rows, costs, steps = [], {}, {}
     for s in spacings:
         reps = [_osteoporosis_run(s, years) for _ in range(1 if quick or s <= 0.2 else 3)]
@@ -878,7 +881,9 @@ def format_report(report: dict) -> str:
     mach, rt = m["machine"], m["runtime"]
     lines = [(f"taichi-bone bench{' (quick)' if m.get('quick') else ''}: commit {m['commit']}, "
               f"{mach['cpu_model']} ({mach['logical_cpus']} logical CPUs), arch {rt['arch']}, {rt['precision']}, "
-              f"{rt['threads']} threads, taichi {rt['taichi']}, total {m.get('total_s', 0):.1f} s"),
+              f"{rt['threads']} threads"
+              f"{' pinned to CPUs ' + ','.join(map(str, rt['pinned_cpus'])) if rt.get('pinned_cpus') else ''}, "
+              f"taichi {rt['taichi']}, total {m.get('total_s', 0):.1f} s"),
              f"load average at start {_fmt(mach.get('loadavg_start'))}, end {_fmt(mach.get('loadavg_end'))}", ""]
     head = ("group", "case", "arch", "prec", "thr", "grid", "n_rve", "dt", "substeps", "compile_s", "run_s",
             "value", "unit", "metric")
