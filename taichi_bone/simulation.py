@@ -5,8 +5,9 @@ At t = 0 the mechanics (homogenised stiffness, normal-force centre, beam solutio
 densities) is computed with the initial fbm and **habitual loads**: that is the reference
 ``Psi(r, 0)`` of eq. (mech-stimulus), kept for the whole run. The mechanics is then recomputed
 every ``dt_mech`` and at every change of load or hormone, and the stimulus ``mu`` it gives is frozen
-in between. Between two events one integrator launch advances every RVE of every ensemble member
-through all its substeps (:mod:`taichi_bone.integrators`).
+in between. Between two mechanics updates one integrator launch advances every RVE of every ensemble member
+through all its substeps and returns the state at every output time on the way
+(:meth:`~taichi_bone.integrators.CellIntegrator.advance_segments`; bit for bit one launch per output).
 
 An *ensemble* runs K parameter sets (PTH, κ, λ, dt_mech, preset values, stimulus kind) on the same
 section in the same kernel launches: the state is a flat list of K·n RVEs with a member index.
