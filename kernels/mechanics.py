@@ -139,28 +139,44 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
         _add_chunks(partial, k, dA, out)
 
 
+@ti.func
+def _strain_fields(C1111, W, y, z, sol: ti.template(), k):
+    """ε_xx, σ_xx, Ψ_tissue, Ψ_micro at one node of member k (MODEL_SPEC §8 step 4, §7)."""
+    eps = sol[k, 0] - sol[k, 2] * (y - sol[k, 3]) + sol[k, 1] * (z - sol[k, 4])    # [P eq. Bernoulli]
+    # σ_xx = C1111 ε_xx;  Ψ_tissue = ½ C1111 ε_xx² [P eq. macro-sed];  Ψ_micro = W ε_xx² [P eq. micro-sed]
+    return eps, C1111 * eps, 0.5 * C1111 * eps * eps, W * eps * eps
+
+
 @ti.kernel
-def section_constants(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                      blocks: ti.types.ndarray(dtype=ti.f64, ndim=3),
-                      y: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                      z: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                      dA: ti.f64, pa_per_gpa: ti.f64,
-                      hom: ti.types.ndarray(dtype=ti.f64, ndim=3),
-                      E: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                      partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
-                      m0: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                      m2: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                      serial: ti.template()):
-    """Steps 1-2 of MODEL_SPEC §8 in one launch: :func:`homogenise`, then :func:`section_moments` about the
-    origin and about the normal-force centre ``(m0[k, 1]/m0[k, 0], m0[k, 2]/m0[k, 0])``.
+def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               blocks: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               y: ti.types.ndarray(dtype=ti.f64, ndim=1),
+               z: ti.types.ndarray(dtype=ti.f64, ndim=1),
+               dA: ti.f64, pa_per_gpa: ti.f64,
+               loads: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               hom: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               E: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               m0: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               m2: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               sol: ti.types.ndarray(dtype=ti.f64, ndim=2),
+               fields: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               serial: ti.template()):
+    """The beam solve of MODEL_SPEC §8 in one launch: :func:`homogenise`, :func:`section_moments` about the
+    origin and about the normal-force centre ``(m0[k, 1]/m0[k, 0], m0[k, 2]/m0[k, 0])``, the 3x3 system and the
+    strain and strain-energy field. NumPy twin: :func:`taichi_bone.beam.solve_beam_numpy`.
 
     Args:
         fbm, blocks, hom: as :func:`homogenise` (``hom`` is its ``out``, in GPa).
         y, z, dA, partial: as :func:`section_moments` (m, m²).
         pa_per_gpa: 1e9; E: (K, n) written: the modulus C1111 in Pa that the moments weight.
+        loads: (K, 3) ``(N [N], M_y [N·m], M_z [N·m])`` of every member.
         m0, m2: (K, 6) written: the moments about the origin and about the normal-force centre.
+        sol: (K, 5) written: ``(ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``; meaningless where the section is
+            degenerate (the caller checks m0 and m2: :func:`taichi_bone.beam.check_section_constants`).
+        fields: (4, K, n) written: ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
         serial: run every loop on one thread (small sections on the CPU, where a parallel loop's dispatch costs
-            more than its work; see :func:`serial_below`).
+            more than its work; see :func:`serial_for`).
     """
     ti.loop_config(serialize=serial)
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
@@ -181,32 +197,18 @@ def section_constants(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
     ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
         _add_chunks(partial, k, dA, m2)
-
-
-@ti.kernel
-def strain_energy(C1111: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  W: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  y: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                  z: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                  sol: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  out: ti.types.ndarray(dtype=ti.f64, ndim=3), serial: ti.template()):
-    """Tissue strain, stress and strain energy densities per node (MODEL_SPEC §8 step 4, §7).
-
-    Args:
-        C1111: (K, n) tissue modulus (GPa).
-        W: (K, n) bone-matrix SED coefficient (GPa).
-        y, z: (n,) fixed node coordinates (m).
-        sol: (K, 5) per member ``(ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``.
-        out: (4, K, n) written: ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
-        serial: one thread (as :func:`section_constants`).
-    """
+        # ε₁ = N/EA;  [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]  (MODEL_SPEC §8 step 3; twin: beam._solve_system)
+        H_yy, H_zz, H_yz = m2[k, 3], m2[k, 4], m2[k, 5]
+        det = H_zz * H_yy - H_yz * H_yz
+        sol[k, 0] = loads[k, 0] / m0[k, 0]
+        sol[k, 1] = (H_yy * loads[k, 1] + H_yz * loads[k, 2]) / det
+        sol[k, 2] = (H_yz * loads[k, 1] + H_zz * loads[k, 2]) / det
+        sol[k, 3] = m0[k, 1] / m0[k, 0]
+        sol[k, 4] = m0[k, 2] / m0[k, 0]
     ti.loop_config(serialize=serial)
-    for k, i in ti.ndrange(C1111.shape[0], C1111.shape[1]):
-        yy = y[i] - sol[k, 3]
-        zz = z[i] - sol[k, 4]
-        eps = sol[k, 0] - sol[k, 2] * yy + sol[k, 1] * zz     # [P eq. Bernoulli]
-        c = C1111[k, i]
-        out[0, k, i] = eps
-        out[1, k, i] = c * eps                                 # σ_xx = C1111 ε_xx
-        out[2, k, i] = 0.5 * c * eps * eps                     # Ψ_tissue = ½ C1111 ε_xx²   [P eq. macro-sed]
-        out[3, k, i] = W[k, i] * eps * eps                     # Ψ_micro = W ε_xx²          [P eq. micro-sed]
+    for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
+        eps, sig, psi_t, psi_m = _strain_fields(hom[0, k, i], hom[3, k, i], y[i], z[i], sol, k)
+        fields[0, k, i] = eps
+        fields[1, k, i] = sig
+        fields[2, k, i] = psi_t
+        fields[3, k, i] = psi_m

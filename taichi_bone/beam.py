@@ -175,9 +175,9 @@ def _load_vectors(loads: LoadParams, load_factor, K: int):
     return N, M_y, M_z
 
 
-def _solve_system(m0, m2, N, M_y, M_z):
-    """Section constants -> (ε₁, κ₂, κ₃) (MODEL_SPEC §8 step 3). m0: first-pass moments about the origin,
-    m2: moments about the NC, both (K, 6)."""
+def check_section_constants(m0, m2) -> None:
+    """Raise ``BadInput`` for a degenerate section: zero axial stiffness EA or a singular bending stiffness matrix.
+    m0: first-pass moments about the origin, m2: moments about the NC, both (K, 6)."""
     EA = m0[:, 0]
     H_yy, H_zz, H_yz = m2[:, 3], m2[:, 4], m2[:, 5]
     det = H_zz * H_yy - H_yz * H_yz
@@ -187,6 +187,15 @@ def _solve_system(m0, m2, N, M_y, M_z):
             and (H_zz > 0).all()):
         raise BadInput("the section's bending stiffness matrix is singular (all nodes on one line or one "
                        "point); pass a two-dimensional section")
+
+
+def _solve_system(m0, m2, N, M_y, M_z):
+    """Section constants -> (ε₁, κ₂, κ₃) (MODEL_SPEC §8 step 3), NumPy (the kernel's twin is in
+    :func:`taichi_bone.kernels.mechanics.beam_solve`)."""
+    check_section_constants(m0, m2)
+    EA = m0[:, 0]
+    H_yy, H_zz, H_yz = m2[:, 3], m2[:, 4], m2[:, 5]
+    det = H_zz * H_yy - H_yz * H_yz
     eps1 = N / EA                                            # ε₁ = N/EA
     # [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]   (MODEL_SPEC §8, corrected App. C)
     kappa2 = (H_yy * M_y + H_yz * M_z) / det
@@ -229,23 +238,19 @@ def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsPara
     f, y, z, area = _check_nodes(fbm, y_mm, z_mm, area_mm2, batch=True)
     K, n = f.shape
     N, M_y, M_z = _load_vectors(loads, load_factor, K)
-    serial = km.serial_for(K * n)
     y_m, z_m = units.mm_to_m(y), units.mm_to_m(z)
-    dA = area / units.MM_PER_M ** 2
     hom = np.empty((4, K, n))
-    E = np.empty((K, n))                       # C1111 in Pa
-    partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))
     m0 = np.empty((K, km.N_MOMENTS))
     m2 = np.empty((K, km.N_MOMENTS))
-    # steps 1-2: homogenisation and the moments about the origin and about the normal-force centre, one launch
-    km.section_constants(f, micromechanics.normal_blocks(micro), y_m, z_m, dA, units.PA_PER_GPA, hom, E,
-                         partial, m0, m2, serial)
-    C1111, W = hom[0], hom[3]
-    nc = np.ascontiguousarray(np.stack([m0[:, 1] / m0[:, 0], m0[:, 2] / m0[:, 0]], axis=1))
-    eps1, k2, k3 = _solve_system(m0, m2, N, M_y, M_z)
-    sol = np.ascontiguousarray(np.stack([eps1, k2, k3, nc[:, 0], nc[:, 1]], axis=1))
+    sol = np.empty((K, 5))
     fields = np.empty((4, K, n))
-    km.strain_energy(C1111, W, y_m, z_m, sol, fields, serial)
+    km.beam_solve(f, micromechanics.normal_blocks(micro), y_m, z_m, area / units.MM_PER_M ** 2, units.PA_PER_GPA,
+                  np.stack([N, M_y, M_z], axis=1), hom, np.empty((K, n)),
+                  np.empty((K, km.n_chunks(n), km.N_MOMENTS)), m0, m2, sol, fields, km.serial_for(K * n))
+    check_section_constants(m0, m2)
+    C1111, W = hom[0], hom[3]
+    nc = sol[:, 3:5]
+    eps1, k2, k3 = sol[:, 0].copy(), sol[:, 1].copy(), sol[:, 2].copy()
     return _assemble(m0, m2, nc, (N, M_y, M_z), (eps1, k2, k3), C1111, W, fields)
 
 
