@@ -242,8 +242,8 @@ class CellIntegrator:
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps
-        self.last_steps = steps.sum(axis=0, dtype=np.int32) if S > 1 else steps[0]
-        self.last_flags = flags.max(axis=0) if S > 1 else flags[0]
+        self.last_steps = steps.sum(axis=0, dtype=np.int32)
+        self.last_flags = flags.max(axis=0)
         for s in range(S):
             if np.any(flags[s]):
                 nsteps, dt_eff = plan[s]

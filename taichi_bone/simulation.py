@@ -308,7 +308,7 @@ class Simulation:
         if accepted.size:
             self.n_substeps_done += int(accepted.max(axis=1).sum())
             self.rve_steps_done += int(accepted.sum())
-        return states, (integ.last_hsteps if integ.adaptive else np.broadcast_to(self.hstep, states.shape[:2]))
+        return states, integ.last_hsteps
 
     def _event(self, t: float, mech: list, start_day: float) -> Snapshot:
         """At an output or mechanics time: update the mechanics of the members due, then the snapshot."""
