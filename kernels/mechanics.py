@@ -8,7 +8,11 @@ NumPy twins: :func:`taichi_bone.micromechanics.mori_tanaka` (homogenisation) and
 Batch axis: every per-node array has shape (K, n), for K ensemble members (parameter sets) sharing one
 node list; node coordinates are (n,) and shared. A single section is K = 1.
 
-All arrays are float64 NumPy arrays (or ``ti.ndarray``); the kernels compile once for any (K, n).
+All arrays are float64 NumPy arrays (or ``ti.ndarray``); the kernels compile once for any (K, n) (:func:`beam_solve`
+once per variant: serial for small sections on the CPU, parallel otherwise; :func:`serial_for`).
+
+The simulation uses :func:`beam_solve` (the whole beam solve in one launch); :func:`homogenise` and
+:func:`section_moments` are its stages on their own, for tests and diagnostics.
 
 Reductions are bitwise reproducible run to run and for any thread count: the nodes are cut into
 fixed-size chunks of :data:`CHUNK` nodes; each (member, chunk) pair is summed serially in f64 by one
