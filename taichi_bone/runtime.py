@@ -82,6 +82,13 @@ def _thread_cpu_ns() -> dict[int, int]:
     return out
 
 
+#: rounds of 4 probe launches before :func:`pin_cpu_workers` gives up (one is enough on an idle machine; with a
+#: CPU hog beside it, a worker can sit queued behind the other for several rounds)
+PIN_PROBE_ROUNDS = 4
+#: CPU time a thread must use during a probe round to count as a worker
+PIN_MIN_CPU_NS = 50_000
+
+
 def pin_cpu_workers(n_workers: int) -> tuple:
     """Pin each of Taichi's CPU worker threads to its own CPU (Linux); returns the CPUs, or () when not pinned.
 
@@ -105,14 +112,20 @@ def pin_cpu_workers(n_workers: int) -> tuple:
 
     a = np.ones(8 * n_workers)
     spin(a, 1)                                           # compile outside the measurement
-    before = _thread_cpu_ns()
-    for _ in range(4):                                   # back-to-back launches: every worker takes part
-        spin(a, 200_000)
-    after = _thread_cpu_ns()
     main = threading.get_native_id()
-    used = {t: after[t] - before.get(t, 0) for t in after if t != main}
-    top = max(used.values(), default=0)
-    workers = sorted(t for t, v in used.items() if top > 0 and v > 0.25 * top)
+    found: set = set()
+    for _ in range(PIN_PROBE_ROUNDS):                    # more rounds when a worker got little CPU (a busy machine)
+        before = _thread_cpu_ns()
+        for _ in range(4):                               # back-to-back launches: every worker takes part
+            spin(a, 200_000)
+        after = _thread_cpu_ns()
+        used = {t: after[t] - before.get(t, 0) for t in after if t != main}
+        # a worker queued behind the other still runs a little (0.1-0.3 ms a round under a CPU hog); Taichi's
+        # other threads (compilation) and the idle BLAS threads use none
+        found |= {t for t, v in used.items() if v > PIN_MIN_CPU_NS}
+        if len(found) >= n_workers:
+            break
+    workers = sorted(found)
     if len(workers) != n_workers:
         return ()
     try:
