@@ -55,16 +55,44 @@ ROS_C21, ROS_C31, ROS_C32 = -7.137615036412310, 2.580708087951457, 0.65159500764
 ROS_C41, ROS_C42, ROS_C43 = -2.137148994382534, -0.3214669691237626, -0.6949742501781779
 ROS_M = (2.255570073418735, 0.2870493262186792, 0.4353179431840180, 1.093502252409163)
 ROS_E = (-0.2815431932141155, -0.07276199124938920, -0.1082196201495311, -1.093502252409163)
-#: RVEs per parallel block on the CPU (small blocks balance the two threads on small sections and the RVEs'
-#: different step counts of the adaptive kernel); on CUDA a block of GPU threads
-CPU_BLOCK_DIM = 16
+#: GPU threads per block of the RVE loops on CUDA. (On the CPU ``ti.loop_config(block_dim=...)`` has no effect in
+#: Taichi 1.7.4: see :data:`CPU_MIN_CHUNK`.)
 CUDA_BLOCK_DIM = 128
+#: Taichi 1.7.4 runs a parallel range-for on the CPU as one contiguous chunk of iterations per thread, each chunk at
+#: least this long (compile pass ``make_cpu_multithreading_loop``: ``chunk = max(ceil(n/threads), 512)``, whatever
+#: the block_dim). A plain RVE loop therefore ran a section of <= 512 RVEs on one thread and gave the two threads
+#: 512 and 365 RVEs of the 877-RVE 0.8 mm section, and contiguous halves of any section do unequal work (the
+#: endosteal RVEs take more steps). :func:`rve_loop` deals the RVEs out round-robin instead.
+CPU_MIN_CHUNK = 512
 
 
 def block_dim() -> int:
-    """The parallel block size for the active arch (evaluated when a kernel compiles)."""
+    """The GPU block size of the RVE loops (evaluated when a kernel compiles; ignored by the CPU backend)."""
+    return CUDA_BLOCK_DIM
+
+
+def rve_loop(n: int) -> tuple[int, int]:
+    """``(n_iter, stride)`` of an RVE kernel's parallel loop over ``n`` RVEs (see :func:`rve_index`).
+
+    On a CPU pool of T > 1 threads: ``stride = T`` and ``n_iter = T·max(ceil(n/T), CPU_MIN_CHUNK)``, so that each
+    thread's chunk is exactly ``n_iter/T`` iterations and thread t takes the RVEs t, t+T, t+2T, ... (neighbouring
+    RVEs do similar work, so the threads get equal shares; iterations past the last RVE do nothing). Elsewhere
+    ``(n, 1)``: the plain loop. Every RVE is computed exactly as in the plain loop, so results do not depend on it.
+    """
     from taichi_bone import runtime
-    return CUDA_BLOCK_DIM if runtime.is_initialised() and runtime.current().arch == "cuda" else CPU_BLOCK_DIM
+    threads = runtime.current().cpu_threads if runtime.is_initialised() and runtime.current().arch == "cpu" else 1
+    if threads <= 1 or n <= 1:
+        return int(n), 1
+    return threads * max(-(-int(n) // threads), CPU_MIN_CHUNK), threads
+
+
+@ti.func
+def rve_index(it, n_iter, stride):
+    """The RVE of iteration ``it`` of a loop planned by :func:`rve_loop` (``>= n`` for the padding iterations)."""
+    per = n_iter // stride
+    return (it % per) * stride + it // per
+
+
 #: step-size controller: h_new = h·clip(SAFETY·err^(-1/4), FAC_MIN, FAC_MAX) (Hairer & Wanner §IV.8)
 ROS_SAFETY = 0.9
 ROS_FAC_MIN = 0.2
@@ -306,7 +334,8 @@ def substep(y, c, dt, scheme: ti.template()):
 @ti.kernel
 def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
             member: ti.types.ndarray(dtype=ti.i32, ndim=1), params: ti.types.ndarray(dtype=ti.f64, ndim=2),
-            nsteps: ti.i32, dt: ti.f64, scheme: ti.template(), flags: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+            nsteps: ti.i32, dt: ti.f64, scheme: ti.template(), flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
+            n_iter: ti.i32, stride: ti.i32):
     """Advance every RVE through ``nsteps`` substeps of ``dt`` days, in place.
 
     Args:
@@ -317,23 +346,23 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
         nsteps: number of substeps; dt: substep [day].
         scheme: 0 mprk22, 1 rk4, 2 si_euler (compile-time constant).
         flags: (n,) int32 output; 0 if every substep was fine, else ``8·substep + reason``.
+        n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
-    # Small blocks balance the threads on small sections: each RVE costs thousands of substeps, so the
-    # scheduling overhead of many blocks is nil, while Taichi's default blocks left one of two threads idle
-    # for part of a launch with ~700-900 RVEs (measured 93 -> 65 ns per RVE-substep on 707 RVEs; 45 at 1e4+).
     ti.loop_config(block_dim=ti.static(block_dim()))
-    for i in range(state.shape[0]):
-        c, y = load_rve(state, mu, member, params, i)
-        flag = 0
-        for k in range(nsteps):
-            ynew, reason = substep(y, c, dt, scheme)
-            if reason != 0:
-                flag = 8 * k + reason
-                break
-            y = clip_state(ynew)
-        for j in ti.static(range(5)):
-            state[i, j] = y[j]
-        flags[i] = flag
+    for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
+        i = rve_index(it, n_iter, stride)
+        if i < state.shape[0]:
+            c, y = load_rve(state, mu, member, params, i)
+            flag = 0
+            for k in range(nsteps):
+                ynew, reason = substep(y, c, dt, scheme)
+                if reason != 0:
+                    flag = 8 * k + reason
+                    break
+                y = clip_state(ynew)
+            for j in ti.static(range(5)):
+                state[i, j] = y[j]
+            flags[i] = flag
 
 
 @ti.kernel
@@ -609,7 +638,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
                      hstep: ti.types.ndarray(dtype=ti.f64, ndim=1), rtol: ti.f64, atol_rel: ti.f64,
                      max_steps: ti.i32, out: ti.types.ndarray(dtype=ti.f64, ndim=3),
                      hout: ti.types.ndarray(dtype=ti.f64, ndim=2), flags: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                     steps: ti.types.ndarray(dtype=ti.i32, ndim=3)):
+                     steps: ti.types.ndarray(dtype=ti.i32, ndim=3), n_iter: ti.i32, stride: ti.i32):
     """Advance every RVE through consecutive segments of ``spans[s]`` days with the adaptive ROS4 scheme,
     writing the state at the end of every segment (one launch for all the output times of a mechanics interval).
 
@@ -634,25 +663,28 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
             step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite); an RVE that failed
             stops there (its later segments keep the state it reached, with no steps).
         steps: (S, n, 2) int32 written: accepted and rejected steps of each RVE in every segment.
+        n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
     ti.loop_config(block_dim=ti.static(block_dim()))
-    for i in range(state.shape[0]):
-        c, y = load_rve(state, mu, member, params, i)
-        h = hstep[i]
-        failed = False
-        for s in range(spans.shape[0]):
-            nacc = 0
-            nrej = 0
-            flag = 0
-            if not failed and spans[s] > 0.0:
-                y, h, nacc, nrej, flag = ros4_segment(y, c, spans[s], h, rtol, atol_rel, max_steps)
-                failed = flag != 0
-            for j in ti.static(range(5)):
-                out[s, i, j] = y[j]
-            hout[s, i] = h
-            flags[s, i] = flag
-            steps[s, i, 0] = nacc
-            steps[s, i, 1] = nrej
+    for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
+        i = rve_index(it, n_iter, stride)
+        if i < state.shape[0]:
+            c, y = load_rve(state, mu, member, params, i)
+            h = hstep[i]
+            failed = False
+            for s in range(spans.shape[0]):
+                nacc = 0
+                nrej = 0
+                flag = 0
+                if not failed and spans[s] > 0.0:
+                    y, h, nacc, nrej, flag = ros4_segment(y, c, spans[s], h, rtol, atol_rel, max_steps)
+                    failed = flag != 0
+                for j in ti.static(range(5)):
+                    out[s, i, j] = y[j]
+                hout[s, i] = h
+                flags[s, i] = flag
+                steps[s, i, 0] = nacc
+                steps[s, i, 1] = nrej
 
 
 @ti.kernel

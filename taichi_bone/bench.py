@@ -335,7 +335,7 @@ def _time_kernel(state0, prm, nsteps, dt=0.25, repeats=3):
         y = state0.copy()
         _sync()
         t0 = time.perf_counter()
-        K.advance(y, mu, mem, prm, nsteps, float(dt), 0, flags)
+        K.advance(y, mu, mem, prm, nsteps, float(dt), 0, flags, *K.rve_loop(n))
         _sync()
         times.append(time.perf_counter() - t0)
     if np.any(flags):
@@ -359,7 +359,7 @@ def _time_adaptive(state0, prm, span, rtol=1e-6, repeats=3):
         _sync()
         t0 = time.perf_counter()
         K.advance_adaptive(y, mu, mem, prm, np.array([float(span)]), np.full(n, 0.25), rtol, ATOL_REL,
-                           MAX_ADAPTIVE_STEPS, y[None], hout, flags, steps)
+                           MAX_ADAPTIVE_STEPS, y[None], hout, flags, steps, *K.rve_loop(n))
         _sync()
         times.append(time.perf_counter() - t0)
     if np.any(flags):

@@ -226,7 +226,7 @@ class CellIntegrator:
             hout = np.empty((S, n))
             if n > 0:
                 K.advance_adaptive(y, m, mem, self.params, np.asarray(spans, dtype=np.float64), hstep, self.rtol,
-                                   ATOL_REL, MAX_ADAPTIVE_STEPS, out, hout, flags, steps)
+                                   ATOL_REL, MAX_ADAPTIVE_STEPS, out, hout, flags, steps, *K.rve_loop(n))
                 hstep[:] = hout[-1]
             else:
                 out[:] = y
@@ -238,7 +238,7 @@ class CellIntegrator:
                     np.copyto(out[s], prev)
                 steps[s, :, 0] = nsteps
                 if nsteps > 0 and n > 0:
-                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s])
+                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s], *K.rve_loop(n))
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps

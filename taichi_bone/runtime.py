@@ -33,6 +33,7 @@ class RuntimeInfo:
     debug: bool
     taichi_version: str
     pinned_cpus: tuple = ()   # CPU of each Taichi worker thread when they were pinned (:func:`pin_cpu_workers`)
+    cpu_threads: int = 1      # Taichi's CPU thread pool (cpu_max_num_threads; 1 on CUDA)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -209,10 +210,11 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         else:
             ti.init(arch=ti.cpu, **kwargs)
     ver = ti.__version__
+    cpu_threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads) if actual == "cpu" else 1
     pinned = pin_cpu_workers(_pin_policy(threads, pin_threads)) if actual == "cpu" else ()
     _current = RuntimeInfo(arch=actual, requested_arch=arch, precision=precision, threads=threads, debug=debug,
                            taichi_version=".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver),
-                           pinned_cpus=pinned)
+                           pinned_cpus=pinned, cpu_threads=cpu_threads)
     return _current
 
 
