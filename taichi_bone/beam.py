@@ -17,6 +17,7 @@ Units: inputs and outputs in mm, GPa, N, N·m; SI (m, Pa) inside the section int
 
 :func:`solve_beam` runs on the Taichi kernels of :mod:`taichi_bone.kernels.mechanics`;
 :func:`solve_beam_batch` advances K members (e.g. ensemble parameter sets, or fbm fields) at once;
+:class:`BeamSolver` keeps the checked node list and the kernel buffers for repeated solves (the simulation's);
 :func:`solve_beam_numpy` is the plain NumPy float64 twin.
 """
 from __future__ import annotations
@@ -124,40 +125,59 @@ class BeamBatch:
 # ----------------------------------------------------------------------------------------------- input
 
 
-def _check_nodes(fbm, y_mm, z_mm, area_mm2, batch: bool):
-    f = np.asarray(fbm)
+def _check_coords(y_mm, z_mm, area_mm2):
     y = np.asarray(y_mm)
     z = np.asarray(z_mm)
-    for name, a in (("fbm", f), ("y_mm", y), ("z_mm", z)):
+    for name, a in (("y_mm", y), ("z_mm", z)):
         if a.dtype.kind not in "fiu":
             raise BadInput(f"{name} must be numeric, got dtype {a.dtype}; pass float arrays")
+    if y.ndim != 1 or z.ndim != 1:
+        raise BadInput(f"y_mm and z_mm must be 1-D (n,) node coordinates, got shapes {y.shape} and {z.shape}")
+    if y.shape[0] == 0:
+        raise BadInput("the section has no node; pass at least one node inside the section")
+    if y.shape[0] != z.shape[0]:
+        raise BadInput(f"y_mm and z_mm must have the same number of nodes, got {y.shape[0]} and {z.shape[0]}")
+    y = y.astype(np.float64)
+    z = z.astype(np.float64)
+    for name, a in (("y_mm", y), ("z_mm", z)):
+        if not np.isfinite(a).all():
+            raise BadInput(f"{name} contains NaN or infinite values; pass only the nodes inside the section "
+                           "(Section.nodes() drops the NaN outside)")
+    area = float(area_mm2)
+    if not (np.isfinite(area) and area > 0.0):
+        raise BadInput(f"the area element must be a positive number of mm², got {area_mm2!r}")
+    return np.ascontiguousarray(y), np.ascontiguousarray(z), area
+
+
+def _check_fbm(fbm, n: int, batch: bool):
+    f = np.asarray(fbm)
+    if f.dtype.kind not in "fiu":
+        raise BadInput(f"fbm must be numeric, got dtype {f.dtype}; pass float arrays")
     want = 2 if batch else 1
     if f.ndim != want:
         shape = "(K, n)" if batch else "(n,)"
         raise BadInput(f"fbm must be a {want}-D array {shape} of node values, got shape {f.shape}; "
                        "flatten the section with Section.nodes()")
-    if y.ndim != 1 or z.ndim != 1:
-        raise BadInput(f"y_mm and z_mm must be 1-D (n,) node coordinates, got shapes {y.shape} and {z.shape}")
-    n = f.shape[-1]
-    if n == 0 or (batch and f.shape[0] == 0):
+    if f.shape[-1] == 0 or (batch and f.shape[0] == 0):
         raise BadInput("the section has no node; pass at least one node inside the section")
-    if y.shape[0] != n or z.shape[0] != n:
-        raise BadInput(f"fbm, y_mm and z_mm must have the same number of nodes, got {n}, {y.shape[0]} and "
-                       f"{z.shape[0]}")
-    f = f.astype(np.float64)
-    y = y.astype(np.float64)
-    z = z.astype(np.float64)
-    for name, a in (("fbm", f), ("y_mm", y), ("z_mm", z)):
-        if not np.isfinite(a).all():
-            raise BadInput(f"{name} contains NaN or infinite values; pass only the nodes inside the section "
-                           "(Section.nodes() drops the NaN outside)")
+    if f.shape[-1] != n:
+        raise BadInput(f"fbm, y_mm and z_mm must have the same number of nodes, got {f.shape[-1]}, {n} and {n}")
+    f = np.ascontiguousarray(f, dtype=np.float64)
+    if not np.isfinite(f).all():
+        raise BadInput("fbm contains NaN or infinite values; pass only the nodes inside the section "
+                       "(Section.nodes() drops the NaN outside)")
     if f.min() < 0.0 or f.max() > 1.0:
         raise BadInput(f"fbm must lie in [0, 1], found values in [{f.min():.4g}, {f.max():.4g}]; "
                        "a volume fraction in percent must be divided by 100")
-    area = float(area_mm2)
-    if not (np.isfinite(area) and area > 0.0):
-        raise BadInput(f"the area element must be a positive number of mm², got {area_mm2!r}")
-    return np.ascontiguousarray(f), np.ascontiguousarray(y), np.ascontiguousarray(z), area
+    return f
+
+
+def _check_nodes(fbm, y_mm, z_mm, area_mm2, batch: bool):
+    f = np.asarray(fbm)
+    if f.ndim >= 1 and f.shape[-1] == 0:
+        raise BadInput("the section has no node; pass at least one node inside the section")
+    y, z, area = _check_coords(y_mm, z_mm, area_mm2)
+    return _check_fbm(fbm, y.shape[0], batch), y, z, area
 
 
 def _load_vectors(loads: LoadParams, load_factor, K: int):
@@ -215,9 +235,70 @@ def _assemble(m0, m2, nc_m, loads, curv, C1111, W, fields) -> BeamBatch:
 # ----------------------------------------------------------------------------------------------- Taichi
 
 
+class BeamSolver:
+    """The beam solve of K fbm fields on one fixed node list, on the Taichi kernels (MODEL_SPEC §7-§8).
+
+    The node coordinates, area element, micromechanics and loads are checked and converted once, and the kernel's
+    buffers are allocated once: the simulation keeps one solver per ensemble member and calls :meth:`solve` at
+    every mechanics update. :func:`solve_beam_batch` and :func:`solve_beam` are one-off calls of it.
+
+    Args:
+        y_mm, z_mm: (n,) fixed node coordinates (mm), shared by all members.
+        area_mm2: area element ΔA per node (mm²).
+        micro: micromechanics parameters (shared).
+        loads: load case (shared).
+        K: number of fbm fields solved per call.
+
+    Raises:
+        BadInput: invalid node arrays or area element, or K < 1.
+    """
+
+    def __init__(self, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams, K: int = 1):
+        from taichi_bone.kernels import mechanics as km
+
+        y, z, area = _check_coords(y_mm, z_mm, area_mm2)
+        if int(K) < 1:
+            raise BadInput(f"a beam solve needs at least one fbm field, got K = {K}")
+        self.K, self.n = int(K), y.shape[0]
+        self.loads = loads
+        self._kernel = km.beam_solve
+        self._y_m, self._z_m = units.mm_to_m(y), units.mm_to_m(z)
+        self._dA_m2 = area / units.MM_PER_M ** 2
+        self._blocks = micromechanics.normal_blocks(micro)
+        K, n = self.K, self.n
+        self._hom = np.empty((4, K, n))
+        self._E = np.empty((K, n))
+        self._partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))
+        self._m0 = np.empty((K, km.N_MOMENTS))
+        self._m2 = np.empty((K, km.N_MOMENTS))
+        self._sol = np.empty((K, 5))
+        self._fields = np.empty((4, K, n))
+        self._serial = km.serial_for(K * n)
+
+    def solve(self, fbm, load_factor=1.0) -> BeamBatch:
+        """Beam solve of the (K, n) fbm fields (in [0, 1]) under the loads times ``load_factor`` (scalar or (K,);
+        0.2 for microgravity). Returns a :class:`BeamBatch` that owns its arrays.
+
+        Raises:
+            BadInput: fbm of the wrong shape, non-finite or outside [0, 1]; a degenerate section.
+        """
+        f = _check_fbm(fbm, self.n, batch=True)
+        if f.shape[0] != self.K:
+            raise BadInput(f"this solver takes {self.K} fbm field(s), got {f.shape[0]}")
+        N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
+        self._kernel(f, self._blocks, self._y_m, self._z_m, self._dA_m2, units.PA_PER_GPA,
+                     np.stack([N, M_y, M_z], axis=1), self._hom, self._E, self._partial, self._m0, self._m2,
+                     self._sol, self._fields, self._serial)
+        m0, m2, sol = self._m0.copy(), self._m2.copy(), self._sol.copy()
+        check_section_constants(m0, m2)
+        hom, fields = self._hom.copy(), self._fields.copy()
+        curv = (sol[:, 0], sol[:, 1], sol[:, 2])
+        return _assemble(m0, m2, sol[:, 3:5], (N, M_y, M_z), curv, hom[0], hom[3], fields)
+
+
 def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,
                      load_factor=1.0) -> BeamBatch:
-    """Beam solve of K fbm fields on one node list, on the Taichi kernels.
+    """Beam solve of K fbm fields on one node list, on the Taichi kernels (a one-off :class:`BeamSolver`).
 
     Args:
         fbm: (K, n) bone volume fractions in [0, 1].
@@ -233,25 +314,8 @@ def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsPara
     Raises:
         BadInput: invalid node arrays, fbm outside [0, 1], empty or degenerate section.
     """
-    from taichi_bone.kernels import mechanics as km
-
     f, y, z, area = _check_nodes(fbm, y_mm, z_mm, area_mm2, batch=True)
-    K, n = f.shape
-    N, M_y, M_z = _load_vectors(loads, load_factor, K)
-    y_m, z_m = units.mm_to_m(y), units.mm_to_m(z)
-    hom = np.empty((4, K, n))
-    m0 = np.empty((K, km.N_MOMENTS))
-    m2 = np.empty((K, km.N_MOMENTS))
-    sol = np.empty((K, 5))
-    fields = np.empty((4, K, n))
-    km.beam_solve(f, micromechanics.normal_blocks(micro), y_m, z_m, area / units.MM_PER_M ** 2, units.PA_PER_GPA,
-                  np.stack([N, M_y, M_z], axis=1), hom, np.empty((K, n)),
-                  np.empty((K, km.n_chunks(n), km.N_MOMENTS)), m0, m2, sol, fields, km.serial_for(K * n))
-    check_section_constants(m0, m2)
-    C1111, W = hom[0], hom[3]
-    nc = sol[:, 3:5]
-    eps1, k2, k3 = sol[:, 0].copy(), sol[:, 1].copy(), sol[:, 2].copy()
-    return _assemble(m0, m2, nc, (N, M_y, M_z), (eps1, k2, k3), C1111, W, fields)
+    return BeamSolver(y, z, area, micro, loads, K=f.shape[0]).solve(f, load_factor)
 
 
 def solve_beam(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,
@@ -272,8 +336,8 @@ def solve_beam(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, lo
     Raises:
         BadInput: invalid node arrays, fbm outside [0, 1], empty or degenerate section.
     """
-    _check_nodes(fbm, y_mm, z_mm, area_mm2, batch=False)
-    return solve_beam_batch(np.asarray(fbm)[None, :], y_mm, z_mm, area_mm2, micro, loads, load_factor).member(0)
+    f, y, z, area = _check_nodes(fbm, y_mm, z_mm, area_mm2, batch=False)
+    return BeamSolver(y, z, area, micro, loads).solve(f[None, :], load_factor).member(0)
 
 
 def solve_section(section: Section, params: ModelParams, load_factor: float = 1.0) -> BeamSolution:

@@ -250,34 +250,53 @@ def bench_precision(env, commit, quick: bool, sim_info: dict | None) -> list:
                  cold_wall_self_s=wall_self)]
 
 
+#: rounds of the grid benchmark: each round runs every grid once (interleaved, so that a slow spell of the host
+#: falls on all grids alike) and every grid reports the median of its rounds
+GRID_ROUNDS = 3
+
+
 def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
-    """The same scenario (40 years) on every grid; cost per RVE-year and integration steps per RVE-year."""
+    """The same scenario (40 years) on every grid; cost per RVE-year and integration steps per RVE-year.
+
+    Every grid gets the same statistic: the median wall of ``GRID_ROUNDS`` rounds, each round running every grid
+    once, smallest first (the minimum and every wall are kept in the JSON)."""
     spacings = (0.8, 0.4) if quick else (0.8, 0.4, 0.2, 0.1)
     years = 0.5 if quick else 40.0
+    rounds = 1 if quick else GRID_ROUNDS
     # warm-up: compile every kernel outside the timed runs, on the smallest and the largest grid (the mechanics
     # kernels compile a serial variant for small sections and a parallel one for large; SERIAL_MAX_NODES)
     for s in (spacings[0], spacings[-1]):
         _osteoporosis_run(s, 10.0 / _DAYS_PER_YEAR)
+    reps = {s: [] for s in spacings}
+    for _ in range(rounds):
+        for s in spacings:
+            reps[s].append(_osteoporosis_run(s, years))
     rows, costs, steps = [], {}, {}
     for s in spacings:
-        reps = [_osteoporosis_run(s, years) for _ in range(1 if quick or s <= 0.2 else 3)]
-        r = min(reps, key=lambda x: x["wall_s"])
-        per = r["wall_s"] / (r["n_rve"] * years)
+        walls = sorted(x["wall_s"] for x in reps[s])
+        wall = float(np.median(walls))
+        r = reps[s][0]
+        per = wall / (r["n_rve"] * years)
         costs[s] = per
         steps[s] = r["rve_steps"] / (r["n_rve"] * years)
         rows.append(_row(env, commit, "grid", f"osteoporosis {years:g} y at {s:g} mm",
                          n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
-                         compile_s=0.0, run_s=r["wall_s"], metric="cost per RVE-year", value=per * 1e6, unit="us",
+                         compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=per * 1e6, unit="us",
                          note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
-                              f"setup {r['setup_s']:.2f} s included; warm, best of {len(reps)}; loss "
+                              f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} interleaved "
+                              f"rounds (min {walls[0] / (r['n_rve'] * years) * 1e6:.2f} us); loss "
                               f"{100 * r['loss']:.4f} %",
                          years=years, loss=r["loss"], active_fraction=r["active_fraction"],
-                         steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps],
-                         ns_per_rve_step=r["wall_s"] / max(r["rve_steps"], 1) * 1e9))
+                         steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps[s]],
+                         min_us_per_rve_year=walls[0] / (r["n_rve"] * years) * 1e6,
+                         ns_per_rve_step=wall / max(r["rve_steps"], 1) * 1e9))
     vals = list(costs.values())
     spread = (max(vals) - min(vals)) / min(vals)
+    mins = [min(x["wall_s"] for x in reps[s]) / (reps[s][0]["n_rve"] * years) for s in spacings]
     sv = list(steps.values())
     return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread,
+                  "statistic": f"median of {rounds} interleaved rounds",
+                  "spread_of_minima": (max(mins) - min(mins)) / min(mins),
                   "steps_per_rve_year": {str(k): v for k, v in steps.items()},
                   "steps_spread": (max(sv) - min(sv)) / min(sv)}
 
@@ -800,7 +819,8 @@ def _targets(summary: dict, quick: bool) -> list:
                   "detail": "us per RVE-year " + " / ".join(f"{v:.2f}" for v in g["cost_us_per_rve_year"].values())
                             + "; integration steps per RVE-year " + " / ".join(
                                 f"{v:.2f}" for v in g["steps_per_rve_year"].values())
-                            + f" (spread {100 * g['steps_spread']:.1f} %)"})
+                            + f" (spread {100 * g['steps_spread']:.1f} %); {g['statistic']}; spread of the minima "
+                            f"{100 * g['spread_of_minima']:.1f} %"})
     c = summary.get("calibration")
     if c is not None:
         best = min(c["batched"]["wall_s"], c["sequential"]["wall_s"])

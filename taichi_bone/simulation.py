@@ -133,6 +133,7 @@ class Simulation:
         self.member_index = np.repeat(np.arange(self.K, dtype=np.int32), self.n)
         # Reference SEDs: initial fbm, habitual loads (load factor 1) [P eq. mech-stimulus].
         self.psi0 = {}
+        self._beam_solvers: dict = {}
         self._last_beam: list = [None] * self.K
         self.beam0 = []   # the reference beam solution of every member (t = 0, habitual loads)
         for k in range(self.K):
@@ -153,9 +154,11 @@ class Simulation:
 
     # ----------------------------------------------------------------------------------------- mechanics
     def _beam(self, k: int, load_factor: float, fbm: np.ndarray | None = None):
-        p = self.members[k]
+        if k not in self._beam_solvers:       # node checks and kernel buffers once per member
+            p = self.members[k]
+            self._beam_solvers[k] = beam_mod.BeamSolver(self.y_mm, self.z_mm, self.area_mm2, p.micro, p.loads)
         f = self.state[k, :, 4] if fbm is None else fbm
-        return beam_mod.solve_beam(f, self.y_mm, self.z_mm, self.area_mm2, p.micro, p.loads, load_factor=load_factor)
+        return self._beam_solvers[k].solve(f[None, :], load_factor).member(0)
 
     def update_mechanics(self, k: int) -> None:
         """Recompute stiffness, NC, beam solution, SEDs and the frozen stimulus of member ``k`` (MODEL_SPEC §8-§9)."""
