@@ -274,26 +274,36 @@ class BeamSolver:
         self._sol = np.empty((K, 5))
         self._fields = np.empty((4, K, n))
         self._serial = km.serial_for(K * n)
+        self._load_cache: dict = {}
 
-    def solve(self, fbm, load_factor=1.0) -> BeamBatch:
+    def solve(self, fbm, load_factor=1.0, validate: bool = True) -> BeamBatch:
         """Beam solve of the (K, n) fbm fields (in [0, 1]) under the loads times ``load_factor`` (scalar or (K,);
-        0.2 for microgravity). Returns a :class:`BeamBatch` that owns its arrays.
+        0.2 for microgravity). Returns a :class:`BeamBatch` that owns its arrays. ``validate=False`` skips the
+        value checks of fbm (not its shape), for fbm the cell kernels produced (clipped to [0, 1]).
 
         Raises:
             BadInput: fbm of the wrong shape, non-finite or outside [0, 1]; a degenerate section.
         """
-        f = _check_fbm(fbm, self.n, batch=True)
+        if validate:
+            f = _check_fbm(fbm, self.n, batch=True)
+        else:
+            f = np.ascontiguousarray(fbm, dtype=np.float64)
+            if f.ndim != 2 or f.shape[1] != self.n:
+                raise BadInput(f"fbm must have shape (K, {self.n}), got {f.shape}")
         if f.shape[0] != self.K:
             raise BadInput(f"this solver takes {self.K} fbm field(s), got {f.shape[0]}")
-        N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
-        self._kernel(f, self._blocks, self._y_m, self._z_m, self._dA_m2, units.PA_PER_GPA,
-                     np.stack([N, M_y, M_z], axis=1), self._hom, self._E, self._partial, self._m0, self._m2,
-                     self._sol, self._fields, self._serial)
+        key = np.asarray(load_factor, dtype=np.float64).tobytes()
+        if key not in self._load_cache:                     # N, M_y, M_z per load factor (a few per run)
+            N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
+            self._load_cache[key] = (N, M_y, M_z, np.ascontiguousarray(np.stack([N, M_y, M_z], axis=1)))
+        N, M_y, M_z, loads = self._load_cache[key]
+        self._kernel(f, self._blocks, self._y_m, self._z_m, self._dA_m2, units.PA_PER_GPA, loads, self._hom,
+                     self._E, self._partial, self._m0, self._m2, self._sol, self._fields, self._serial)
         m0, m2, sol = self._m0.copy(), self._m2.copy(), self._sol.copy()
         check_section_constants(m0, m2)
         hom, fields = self._hom.copy(), self._fields.copy()
         curv = (sol[:, 0], sol[:, 1], sol[:, 2])
-        return _assemble(m0, m2, sol[:, 3:5], (N, M_y, M_z), curv, hom[0], hom[3], fields)
+        return _assemble(m0, m2, sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()), curv, hom[0], hom[3], fields)
 
 
 def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,

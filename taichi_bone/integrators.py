@@ -196,16 +196,28 @@ class CellIntegrator:
         self._run(y, m, mem, [t_span_days], dt, out[None], hstep)
         return out
 
-    def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None) -> np.ndarray:
+    def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None, validate: bool = True
+                         ) -> np.ndarray:
         """Advance ``state`` through consecutive spans (days) in one launch, with μ frozen, and return the state at
         the end of every span, ``(S, n, 5)``: the output times of one mechanics interval. The result equals S
         calls of :meth:`advance` (bit for bit, ``hstep`` carried between them); ``last_steps`` sums the steps
         over the spans and ``last_segment_steps`` ``(S, n, 2)`` keeps them per span, ``last_hsteps`` ``(S, n)``
         the step proposal of every RVE at the end of every span (``ros4``; ``dt`` for the fixed schemes).
 
-        Arguments as :meth:`advance`; ``state`` is not modified.
+        Arguments as :meth:`advance`; ``state`` is not modified. ``validate=False`` skips the value checks of
+        state, μ and members (not the shapes): for a caller whose state came out of the previous launch (the
+        kernels clip it and flag non-finite values) and whose μ it checked itself, as :class:`Simulation` does.
         """
-        y, m, mem, _ = _check_inputs(state, mu, member, self.params)
+        if validate:
+            y, m, mem, _ = _check_inputs(state, mu, member, self.params)
+        else:
+            y, m, mem = state, mu, member
+            n = np.shape(y)[0]
+            if not all(isinstance(a, np.ndarray) and a.flags.c_contiguous and a.shape[:1] == (n,)
+                       for a in (y, m, mem)) or y.dtype != np.float64 or m.dtype != np.float64 \
+                    or mem.dtype != np.int32:
+                raise BadInput("validate=False needs C-contiguous state (n, 5) and mu (n,) float64 arrays and "
+                               "int32 members (n,); pass validate=True to convert them")
         spans = [float(s) for s in np.atleast_1d(np.asarray(spans_days, dtype=np.float64))]
         out = np.empty((len(spans),) + y.shape)
         self._run(y, m, mem, spans, dt, out, hstep)

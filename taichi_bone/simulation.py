@@ -151,14 +151,16 @@ class Simulation:
         self.hstep = np.full(self.K * self.n, float(num.dt_day))
         self.n_substeps_done = 0
         self.rve_steps_done = 0
+        self._integrators: dict = {}   # CellIntegrator per PTH level of the members (_integrator)
 
     # ----------------------------------------------------------------------------------------- mechanics
     def _beam(self, k: int, load_factor: float, fbm: np.ndarray | None = None):
         if k not in self._beam_solvers:       # node checks and kernel buffers once per member
             p = self.members[k]
             self._beam_solvers[k] = beam_mod.BeamSolver(self.y_mm, self.z_mm, self.area_mm2, p.micro, p.loads)
-        f = self.state[k, :, 4] if fbm is None else fbm
-        return self._beam_solvers[k].solve(f[None, :], load_factor).member(0)
+        if fbm is None:   # the state's fbm: the kernels' output, clipped to [0, 1]
+            return self._beam_solvers[k].solve(self.state[k, None, :, 4], load_factor, validate=False).member(0)
+        return self._beam_solvers[k].solve(fbm[None, :], load_factor).member(0)
 
     def update_mechanics(self, k: int) -> None:
         """Recompute stiffness, NC, beam solution, SEDs and the frozen stimulus of member ``k`` (MODEL_SPEC §8-§9)."""
@@ -186,13 +188,15 @@ class Simulation:
         ts = np.unique(np.round(np.concatenate([np.asarray(t, float) for t in ts]), 9))
         return ts[(ts >= 0) & (ts <= dur + 1e-9)]
 
-    def _parameter_matrix(self) -> np.ndarray:
-        rows = []
-        for _k, p in enumerate(self.members):
-            rows.append(cells.pack_parameters(p, PTH_pM=self.scenario.pth_at(self.t_day, p),
-                                              kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
-                                              lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0))
-        return np.stack(rows)
+    def _integrator(self) -> CellIntegrator:
+        """The cell integrator for the parameters at ``t_day`` (packed rows and checks once per PTH level)."""
+        pth = tuple(float(self.scenario.pth_at(self.t_day, p)) for p in self.members)
+        if pth not in self._integrators:
+            rows = [cells.pack_parameters(p, PTH_pM=pth_k, kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
+                                          lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0)
+                    for p, pth_k in zip(self.members, pth)]
+            self._integrators[pth] = CellIntegrator(np.stack(rows), self.scheme, rtol=self.rtol)
+        return self._integrators[pth]
 
     # ----------------------------------------------------------------------------------------- output
     def bone_area_mm2(self) -> np.ndarray:
@@ -302,10 +306,16 @@ class Simulation:
         """Advance every RVE from ``t_day`` through the output times ``window`` in one integrator launch (μ and the
         parameters frozen): the states ``(S, K·n, 5)`` and step sizes ``(S, K·n)`` at those times."""
         spans = np.diff(np.concatenate([[self.t_day], window]))
-        integ = CellIntegrator(self._parameter_matrix(), self.scheme, rtol=self.rtol)
+        integ = self._integrator()
         hstep = self.hstep.copy()
-        states = integ.advance_segments(self.state.reshape(-1, 5), self.mu.reshape(-1), self.member_index, spans,
-                                        self.dt_day, hstep=hstep)
+        mu = self.mu.reshape(-1)
+        if not np.isfinite(mu).all():
+            raise BadInput("the mechanical stimulus mu is non-finite; check the loads and the stimulus parameters "
+                           "(stimulus.K_GPa) of every member")
+        # the state is the kernels' own output (validated at t = 0 and clipped, non-finite values flagged): the
+        # integrator's value checks are skipped
+        states = integ.advance_segments(self.state.reshape(-1, 5), mu, self.member_index, spans, self.dt_day,
+                                        hstep=hstep, validate=False)
         # steps of the slowest RVE in each output span (the critical path; the substeps of a fixed scheme) and of all
         accepted = integ.last_segment_steps[:, :, 0]
         if accepted.size:

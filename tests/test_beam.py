@@ -366,3 +366,26 @@ def test_bad_inputs_raise(solver):
         beam.solve_beam_batch(np.full((2, y.size), 0.5), y, z, DA, MICRO, LOADS, load_factor=[1.0, 0.2, 0.3])
     # a valid call passes
     assert call().EA_N > 0
+
+
+def test_beam_solver_reuses_buffers_without_aliasing_its_results():
+    """BeamSolver keeps its kernel buffers and load vectors between solves: every result owns its arrays, and the
+    unvalidated path (fbm straight from the cell kernels) gives the validated result bit for bit."""
+    f0, y, z = _ellipse_section(seed=3)
+    solver = beam.BeamSolver(y, z, DA, MICRO, LOADS)
+    a = solver.solve(f0[None, :], 1.0)
+    a_psi, a_N = a.psi_micro_GPa.copy(), a.N_N.copy()
+    b = solver.solve(np.clip(f0 * 0.9, 0, 1)[None, :], 0.2, validate=False)
+    c = solver.solve(f0[None, :], 1.0, validate=False)
+    assert a.psi_micro_GPa.tobytes() == a_psi.tobytes() and a.N_N.tobytes() == a_N.tobytes()   # not overwritten
+    assert b.N_N[0] == pytest.approx(0.2 * a.N_N[0], rel=1e-15)
+    assert c.member(0).to_json_dict() == a.member(0).to_json_dict()
+    assert c.psi_micro_GPa.tobytes() == a.psi_micro_GPa.tobytes()
+    one = beam.solve_beam(f0, y, z, DA, MICRO, LOADS)
+    assert one.to_json_dict() == a.member(0).to_json_dict()
+    with pytest.raises(BadInput, match="fbm must lie in"):
+        solver.solve(np.full((1, y.size), 1.5))
+    with pytest.raises(BadInput, match="shape"):
+        solver.solve(np.full((1, y.size + 1), 0.5), validate=False)
+    with pytest.raises(BadInput, match="takes 1 fbm"):
+        solver.solve(np.full((2, y.size), 0.5))

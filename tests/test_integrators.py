@@ -199,3 +199,16 @@ def test_round_robin_rve_loop_matches_the_plain_loop_bitwise(n):
     for plan, r in res.items():
         for a, b in zip(r, ref):
             np.testing.assert_array_equal(a, b, err_msg=f"loop plan {plan}")
+
+
+def test_advance_segments_without_validation_is_the_same_launch():
+    prm = cells.pack_parameters(PAPER, PAPER.hormones.PTH_osteoporosis_pM, 0.0, 0.0)
+    y0 = cells.steady_state(np.linspace(0.05, 0.95, 40), prm)
+    mu = np.linspace(-0.3, 0.3, 40)
+    mem = np.zeros(40, np.int32)
+    a, b = CellIntegrator(prm), CellIntegrator(prm)
+    ya = a.advance_segments(y0, mu, mem, [100.0, 50.0], 0.25, hstep=np.full(40, 0.25))
+    yb = b.advance_segments(y0, mu, mem, [100.0, 50.0], 0.25, hstep=np.full(40, 0.25), validate=False)
+    assert ya.tobytes() == yb.tobytes() and a.last_hsteps.tobytes() == b.last_hsteps.tobytes()
+    with pytest.raises(BadInput, match="validate=False needs"):
+        b.advance_segments(y0, mu, mem.astype(np.int64), [1.0], 0.25, validate=False)

@@ -225,3 +225,12 @@ def test_one_launch_per_mechanics_interval_equals_one_launch_per_output(young, p
         for key in ("fbm", "OBa_pM", "h_day", "mu"):
             assert np.array_equal(sa.fields[key], sb.fields[key]), (sa.time_day, key)
     assert (a.n_substeps, a.rve_steps) == (b.n_substeps, b.rve_steps)
+
+
+def test_non_finite_stimulus_is_refused_before_a_launch(young, paper, monkeypatch):
+    """The simulation skips the integrator's value checks of its own state, but not of the stimulus mu."""
+    from taichi_bone import simulation as sim_mod
+    sim = Simulation(young, [paper.with_values(stimulus={"kind": "micro"})], scenarios.osteoporosis(1.0))
+    monkeypatch.setattr(sim_mod.stimulus, "stimulus_mu", lambda psi, psi0, K: np.full(psi.shape, np.nan))
+    with pytest.raises(BadInput, match="stimulus mu is non-finite"):
+        sim.run()
