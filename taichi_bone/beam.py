@@ -173,9 +173,6 @@ def _check_fbm(fbm, n: int, batch: bool):
 
 
 def _check_nodes(fbm, y_mm, z_mm, area_mm2, batch: bool):
-    f = np.asarray(fbm)
-    if f.ndim >= 1 and f.shape[-1] == 0:
-        raise BadInput("the section has no node; pass at least one node inside the section")
     y, z, area = _check_coords(y_mm, z_mm, area_mm2)
     return _check_fbm(fbm, y.shape[0], batch), y, z, area
 
