@@ -163,8 +163,21 @@ class CellIntegrator:
         self.code = scheme_code(scheme)
         self.adaptive = scheme in ADAPTIVE_SCHEMES
         self.rtol = check_tolerance(rtol)
-        self.last_flags: np.ndarray | None = None
-        self.last_steps: np.ndarray | None = None
+        self.last_segment_steps: np.ndarray | None = None
+        self.last_segment_flags: np.ndarray | None = None
+        self.last_hsteps: np.ndarray | None = None
+
+    @property
+    def last_steps(self) -> np.ndarray | None:
+        """(n, 2) accepted and rejected steps of every RVE in the last call, summed over its spans."""
+        st = self.last_segment_steps
+        return None if st is None else st.sum(axis=0, dtype=np.int32)
+
+    @property
+    def last_flags(self) -> np.ndarray | None:
+        """(n,) the largest flag of every RVE over the spans of the last call (0: no failure)."""
+        fl = self.last_segment_flags
+        return None if fl is None else fl.max(axis=0)
 
     def advance(self, state, mu, member, t_span_days: float, dt: float, out=None, hstep=None) -> np.ndarray:
         """Advance ``state`` by ``t_span_days`` with substeps ``≤ dt`` and μ frozen.
@@ -193,7 +206,7 @@ class CellIntegrator:
         elif not (isinstance(out, np.ndarray) and out.shape == y.shape and out.dtype == np.float64
                   and out.flags.c_contiguous):
             raise BadInput(f"out must be a C-contiguous float64 array of shape {y.shape}.")
-        self._run(y, m, mem, [t_span_days], dt, out[None], hstep)
+        self._run(y, m, mem, np.array([t_span_days], dtype=np.float64), dt, out[None], hstep)
         return out
 
     def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None, validate: bool = True
@@ -218,32 +231,35 @@ class CellIntegrator:
                     or mem.dtype != np.int32:
                 raise BadInput("validate=False needs C-contiguous state (n, 5) and mu (n,) float64 arrays and "
                                "int32 members (n,); pass validate=True to convert them")
-        spans = [float(s) for s in np.atleast_1d(np.asarray(spans_days, dtype=np.float64))]
-        out = np.empty((len(spans),) + y.shape)
-        self._run(y, m, mem, spans, dt, out, hstep)
+        spans = np.ascontiguousarray(np.atleast_1d(np.asarray(spans_days, dtype=np.float64)))
+        out = np.empty((spans.shape[0],) + y.shape)
+        self._run(y, m, mem, spans, dt, out, hstep, check_hstep=validate)
         return out
 
-    def _run(self, y, m, mem, spans, dt, out, hstep):
+    def _run(self, y, m, mem, spans, dt, out, hstep, check_hstep: bool = True):
         S, n = out.shape[0], y.shape[0]
-        plan = [substeps_for(s, float(dt)) for s in spans]          # validates every span and dt
-        flags = np.zeros((S, n), dtype=np.int32)
-        steps = np.zeros((S, n, 2), dtype=np.int32)
+        plan = [substeps_for(s, float(dt)) for s in spans.tolist()]          # validates every span and dt
         if self.adaptive:
             if hstep is None:
                 hstep = np.full(n, float(dt))
             elif not (isinstance(hstep, np.ndarray) and hstep.shape == (n,) and hstep.dtype == np.float64
-                      and hstep.flags.c_contiguous and np.all(np.isfinite(hstep)) and np.all(hstep > 0)):
+                      and hstep.flags.c_contiguous
+                      and (not check_hstep or (np.all(np.isfinite(hstep)) and np.all(hstep > 0)))):
                 raise BadInput(f"hstep must be a C-contiguous float64 array of shape ({n},) with finite "
                                "positive steps [day]; start from numpy.full(n, numerics.dt_day).")
             hout = np.empty((S, n))
+            flags = np.empty((S, n), dtype=np.int32)          # the kernel writes every entry
+            steps = np.empty((S, n, 2), dtype=np.int32)
             if n > 0:
-                K.advance_adaptive(y, m, mem, self.params, np.asarray(spans, dtype=np.float64), hstep, self.rtol,
-                                   ATOL_REL, MAX_ADAPTIVE_STEPS, out, hout, flags, steps, *K.rve_loop(n))
+                K.advance_adaptive(y, m, mem, self.params, spans, hstep, self.rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
+                                   out, hout, flags, steps, *K.rve_loop(n))
                 hstep[:] = hout[-1]
             else:
                 out[:] = y
             self.last_hsteps = hout
         else:
+            flags = np.zeros((S, n), dtype=np.int32)
+            steps = np.zeros((S, n, 2), dtype=np.int32)
             prev = y
             for s, (nsteps, dt_eff) in enumerate(plan):
                 if out[s].ctypes.data != prev.ctypes.data:     # in place when out aliases the input
@@ -254,13 +270,13 @@ class CellIntegrator:
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps
-        self.last_steps = steps.sum(axis=0, dtype=np.int32)
-        self.last_flags = flags.max(axis=0)
-        for s in range(S):
-            if np.any(flags[s]):
-                nsteps, dt_eff = plan[s]
-                _raise_unstable(flags[s], self.scheme, dt_eff, MAX_ADAPTIVE_STEPS if self.adaptive else nsteps,
-                                segment=(s, S))
+        self.last_segment_flags = flags
+        if flags.any():
+            for s in range(S):
+                if np.any(flags[s]):
+                    nsteps, dt_eff = plan[s]
+                    _raise_unstable(flags[s], self.scheme, dt_eff, MAX_ADAPTIVE_STEPS if self.adaptive else nsteps,
+                                    segment=(s, S))
 
 
 # --------------------------------------------------------------------------------------------------
