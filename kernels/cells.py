@@ -66,11 +66,6 @@ CUDA_BLOCK_DIM = 128
 CPU_MIN_CHUNK = 512
 
 
-def block_dim() -> int:
-    """The GPU block size of the RVE loops (evaluated when a kernel compiles; ignored by the CPU backend)."""
-    return CUDA_BLOCK_DIM
-
-
 def rve_loop(n: int) -> tuple[int, int]:
     """``(n_iter, stride)`` of an RVE kernel's parallel loop over ``n`` RVEs (see :func:`rve_index`).
 
@@ -348,7 +343,7 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
         flags: (n,) int32 output; 0 if every substep was fine, else ``8·substep + reason``.
         n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
-    ti.loop_config(block_dim=ti.static(block_dim()))
+    ti.loop_config(block_dim=CUDA_BLOCK_DIM)
     for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
         i = rve_index(it, n_iter, stride)
         if i < state.shape[0]:
@@ -665,7 +660,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
         steps: (S, n, 2) int32 written: accepted and rejected steps of each RVE in every segment.
         n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
-    ti.loop_config(block_dim=ti.static(block_dim()))
+    ti.loop_config(block_dim=CUDA_BLOCK_DIM)
     for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
         i = rve_index(it, n_iter, stride)
         if i < state.shape[0]:
