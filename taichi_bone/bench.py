@@ -147,6 +147,7 @@ def _osteoporosis_run(spacing_mm: float, years: float, preset: str = "paper") ->
             "rve_steps": int(rec.rve_steps), "scheme": p.numerics.scheme, "rtol": float(p.numerics.rtol),
             "dt_day": float(p.numerics.dt_day), "years": float(years), "spacing_mm": float(spacing_mm),
             "loss": float(-rec.relative_area_change()[0, -1]),
+            "mechanics_intervals": int(len(sim.mechanics_times(0))),
             "active_fraction": float(np.mean((fbm0 > 0.0) & (fbm0 < 1.0)))}
 
 
@@ -294,7 +295,13 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
     spread = (max(vals) - min(vals)) / min(vals)
     mins = [min(x["wall_s"] for x in reps[s]) / (reps[s][0]["n_rve"] * years) for s in spacings]
     sv = list(steps.values())
+    # what the finest grid's cost per RVE-year does not explain, per mechanics interval: an estimate of the fixed
+    # cost of one interval (launches, mechanics, Python), assuming the finest grid amortises its own
+    finest = costs[spacings[-1]]
+    fixed = {str(s): (costs[s] - finest) * reps[s][0]["n_rve"] * years / max(reps[s][0]["mechanics_intervals"], 1)
+             * 1e3 for s in spacings}
     return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread,
+                  "fixed_ms_per_interval_estimate": fixed,
                   "statistic": f"median of {rounds} interleaved rounds",
                   "spread_of_minima": (max(mins) - min(mins)) / min(mins),
                   "steps_per_rve_year": {str(k): v for k, v in steps.items()},
@@ -820,7 +827,9 @@ def _targets(summary: dict, quick: bool) -> list:
                             + "; integration steps per RVE-year " + " / ".join(
                                 f"{v:.2f}" for v in g["steps_per_rve_year"].values())
                             + f" (spread {100 * g['steps_spread']:.1f} %); {g['statistic']}; spread of the minima "
-                            f"{100 * g['spread_of_minima']:.1f} %"})
+                            f"{100 * g['spread_of_minima']:.1f} %; fixed cost per mechanics interval beyond the finest "
+                            "grid's rate (estimate) " + " / ".join(
+                                f"{v:.2f}" for v in g["fixed_ms_per_interval_estimate"].values()) + " ms"})
     c = summary.get("calibration")
     if c is not None:
         best = min(c["batched"]["wall_s"], c["sequential"]["wall_s"])
