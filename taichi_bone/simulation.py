@@ -151,7 +151,7 @@ class Simulation:
         self.hstep = np.full(self.K * self.n, float(num.dt_day))
         self.n_substeps_done = 0
         self.rve_steps_done = 0
-        self._integrators: dict = {}   # CellIntegrator per PTH level of the members (_integrator)
+        self._integrator_cache: tuple | None = None   # (PTH levels of the members, their CellIntegrator)
 
     # ----------------------------------------------------------------------------------------- mechanics
     def _beam(self, k: int, load_factor: float, fbm: np.ndarray | None = None):
@@ -189,14 +189,15 @@ class Simulation:
         return ts[(ts >= 0) & (ts <= dur + 1e-9)]
 
     def _integrator(self) -> CellIntegrator:
-        """The cell integrator for the parameters at ``t_day`` (packed rows and checks once per PTH level)."""
+        """The cell integrator for the parameters at ``t_day`` (packed rows and checks once per PTH level; only the
+        current level is kept)."""
         pth = tuple(float(self.scenario.pth_at(self.t_day, p)) for p in self.members)
-        if pth not in self._integrators:
+        if self._integrator_cache is None or self._integrator_cache[0] != pth:   # the current level only
             rows = [cells.pack_parameters(p, PTH_pM=pth_k, kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
                                           lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0)
                     for p, pth_k in zip(self.members, pth)]
-            self._integrators[pth] = CellIntegrator(np.stack(rows), self.scheme, rtol=self.rtol)
-        return self._integrators[pth]
+            self._integrator_cache = (pth, CellIntegrator(np.stack(rows), self.scheme, rtol=self.rtol))
+        return self._integrator_cache[1]
 
     # ----------------------------------------------------------------------------------------- output
     def bone_area_mm2(self) -> np.ndarray:
