@@ -296,11 +296,12 @@ class BeamSolver:
         N, M_y, M_z, loads = self._load_cache[key]
         self._kernel(f, self._blocks, self._y_m, self._z_m, self._dA_m2, units.PA_PER_GPA, loads, self._hom,
                      self._E, self._partial, self._m0, self._m2, self._sol, self._fields, self._serial)
-        m0, m2, sol = self._m0.copy(), self._m2.copy(), self._sol.copy()
-        check_section_constants(m0, m2)
-        hom, fields = self._hom.copy(), self._fields.copy()
+        check_section_constants(self._m0, self._m2)
+        # the result must own its arrays (the buffers are reused): _assemble copies the moments it keeps
+        sol, hom, fields = self._sol.copy(), self._hom.copy(), self._fields.copy()
         curv = (sol[:, 0], sol[:, 1], sol[:, 2])
-        return _assemble(m0, m2, sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()), curv, hom[0], hom[3], fields)
+        return _assemble(self._m0, self._m2, sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()), curv, hom[0], hom[3],
+                         fields)
 
 
 def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,
