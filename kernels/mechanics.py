@@ -9,7 +9,9 @@ Batch axis: every per-node array has shape (K, n), for K ensemble members (param
 node list; node coordinates are (n,) and shared. A single section is K = 1.
 
 All arrays are float64 NumPy arrays (or ``ti.ndarray``); the kernels compile once for any (K, n) (:func:`beam_solve`
-once per variant: serial for small sections on the CPU, parallel otherwise; :func:`serial_for`).
+once per variant: serial for small sections on the CPU, parallel otherwise; :func:`serial_for`). Every NumPy array
+argument of a launch costs about 8 µs of Python in Taichi 1.7.4, more than the work of a hundred nodes:
+:func:`beam_solve` packs its per-node and per-member outputs into one array each.
 
 The simulation uses :func:`beam_solve` (the whole beam solve in one launch); :func:`homogenise` and
 :func:`section_moments` are its stages on their own, for tests and diagnostics.
@@ -24,6 +26,14 @@ import taichi as ti
 CHUNK = 256
 #: Number of section moments returned by :func:`section_moments`.
 N_MOMENTS = 6
+#: Rows of the per-node output ``nodes`` (8, K, n) of :func:`beam_solve`: the first Mandel column of C_tissue and
+#: the SED coefficient W (GPa), then the strain and stress fields (–, GPa) and the two strain energy densities (GPa).
+NODE_ROWS = ("C1111_GPa", "C1122_GPa", "C1133_GPa", "W_micro_GPa", "eps_xx", "sigma_xx_GPa", "psi_tissue_GPa",
+             "psi_micro_GPa")
+ROW_C1111, ROW_W, ROW_FIELDS = 0, 3, 4
+#: Rows of the per-member output ``sect`` (K, 3, N_MOMENTS) of :func:`beam_solve`: the moments about the origin,
+#: the moments about the normal-force centre, and the solution ``(ε₁, κ₂, κ₃, y_NC, z_NC)`` (the last entry unused).
+SECT_M0, SECT_M2, SECT_SOL = 0, 1, 2
 
 #: On the CPU, sections of at most this many nodes (all members together) run the mechanics loops on one
 #: thread: a parallel loop's dispatch to Taichi's thread pool costs about 0.1 ms on the 2-vCPU benchmark VM,
@@ -92,33 +102,30 @@ def homogenise(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
 
 
 @ti.func
-def _chunk_sum(E: ti.template(), y: ti.template(), z: ti.template(), k, c, y0, z0, partial: ti.template()):
-    """``partial[k, c] =`` the serial f64 sum of ``E·(1, y', z', y'², z'², y'z')`` over chunk c of member k."""
+def _chunk_sum(E: ti.template(), yz: ti.template(), k, c, y0, z0):
+    """The serial f64 sum of ``E·(1, y', z', y'², z'², y'z')`` over chunk c of member k (``y' = y − y0``)."""
     s = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
     for i in range(c * CHUNK, ti.min((c + 1) * CHUNK, E.shape[1])):   # serial within the chunk
         e = E[k, i]
-        yy = y[i] - y0
-        zz = z[i] - z0
+        yy = yz[0, i] - y0
+        zz = yz[1, i] - z0
         s += ti.Vector([e, e * yy, e * zz, e * yy * yy, e * zz * zz, e * yy * zz], dt=ti.f64)
-    for q in ti.static(range(N_MOMENTS)):
-        partial[k, c, q] = s[q]
+    return s
 
 
 @ti.func
-def _add_chunks(partial: ti.template(), k, dA, out: ti.template()):
-    """``out[k] =`` member k's chunk sums added serially in chunk order, times ΔA."""
+def _add_chunks(partial: ti.template(), k, dA):
+    """Member k's chunk sums added serially in chunk order, times ΔA."""
     t = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
     for c in range(partial.shape[1]):                           # serial over chunks, in order
         for q in ti.static(range(N_MOMENTS)):
             t[q] += partial[k, c, q]
-    for q in ti.static(range(N_MOMENTS)):
-        out[k, q] = t[q] * dA
+    return t * dA
 
 
 @ti.kernel
 def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                    y: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                    z: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                    yz: ti.types.ndarray(dtype=ti.f64, ndim=2),
                     origin: ti.types.ndarray(dtype=ti.f64, ndim=2),
                     dA: ti.f64,
                     partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
@@ -131,22 +138,27 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
 
     Args:
         E: (K, n) modulus C1111 per node (Pa).
-        y, z: (n,) node coordinates (m).
+        yz: (2, n) node coordinates y, z (m).
         origin: (K, 2) reference point (m): zeros for the first pass, the normal-force centre for the second.
         dA: area element (m²).
         partial: (K, n_chunks(n), 6) scratch buffer for the chunk sums.
         out: (K, 6) written.
     """
     for k, c in ti.ndrange(E.shape[0], partial.shape[1]):
-        _chunk_sum(E, y, z, k, c, origin[k, 0], origin[k, 1], partial)
+        s = _chunk_sum(E, yz, k, c, origin[k, 0], origin[k, 1])
+        for q in ti.static(range(N_MOMENTS)):
+            partial[k, c, q] = s[q]
     for k in range(E.shape[0]):
-        _add_chunks(partial, k, dA, out)
+        t = _add_chunks(partial, k, dA)
+        for q in ti.static(range(N_MOMENTS)):
+            out[k, q] = t[q]
 
 
 @ti.func
-def _strain_fields(C1111, W, y, z, sol: ti.template(), k):
+def _strain_fields(C1111, W, y, z, sect: ti.template(), k):
     """ε_xx, σ_xx, Ψ_tissue, Ψ_micro at one node of member k (MODEL_SPEC §8 step 4, §7)."""
-    eps = sol[k, 0] - sol[k, 2] * (y - sol[k, 3]) + sol[k, 1] * (z - sol[k, 4])    # [P eq. Bernoulli]
+    eps1, kappa2, kappa3 = sect[k, SECT_SOL, 0], sect[k, SECT_SOL, 1], sect[k, SECT_SOL, 2]
+    eps = eps1 - kappa3 * (y - sect[k, SECT_SOL, 3]) + kappa2 * (z - sect[k, SECT_SOL, 4])    # [P eq. Bernoulli]
     # σ_xx = C1111 ε_xx;  Ψ_tissue = ½ C1111 ε_xx² [P eq. macro-sed];  Ψ_micro = W ε_xx² [P eq. micro-sed]
     return eps, C1111 * eps, 0.5 * C1111 * eps * eps, W * eps * eps
 
@@ -154,31 +166,29 @@ def _strain_fields(C1111, W, y, z, sol: ti.template(), k):
 @ti.kernel
 def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
                blocks: ti.types.ndarray(dtype=ti.f64, ndim=3),
-               y: ti.types.ndarray(dtype=ti.f64, ndim=1),
-               z: ti.types.ndarray(dtype=ti.f64, ndim=1),
+               yz: ti.types.ndarray(dtype=ti.f64, ndim=2),
                dA: ti.f64, pa_per_gpa: ti.f64,
                loads: ti.types.ndarray(dtype=ti.f64, ndim=2),
-               hom: ti.types.ndarray(dtype=ti.f64, ndim=3),
                E: ti.types.ndarray(dtype=ti.f64, ndim=2),
                partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
-               m0: ti.types.ndarray(dtype=ti.f64, ndim=2),
-               m2: ti.types.ndarray(dtype=ti.f64, ndim=2),
-               sol: ti.types.ndarray(dtype=ti.f64, ndim=2),
-               fields: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               nodes: ti.types.ndarray(dtype=ti.f64, ndim=3),
+               sect: ti.types.ndarray(dtype=ti.f64, ndim=3),
                serial: ti.template()):
     """The beam solve of MODEL_SPEC §8 in one launch: :func:`homogenise`, :func:`section_moments` about the
-    origin and about the normal-force centre ``(m0[k, 1]/m0[k, 0], m0[k, 2]/m0[k, 0])``, the 3x3 system and the
-    strain and strain-energy field. NumPy twin: :func:`taichi_bone.beam.solve_beam_numpy`.
+    origin and about the normal-force centre ``(m0[1]/m0[0], m0[2]/m0[0])``, the 3x3 system and the strain and
+    strain-energy field. NumPy twin: :func:`taichi_bone.beam.solve_beam_numpy`.
 
     Args:
-        fbm, blocks, hom: as :func:`homogenise` (``hom`` is its ``out``, in GPa).
-        y, z, dA, partial: as :func:`section_moments` (m, m²).
-        pa_per_gpa: 1e9; E: (K, n) written: the modulus C1111 in Pa that the moments weight.
+        fbm, blocks: as :func:`homogenise`.
+        yz, dA, partial: as :func:`section_moments` (m, m²).
+        pa_per_gpa: 1e9; E: (K, n) scratch: the modulus C1111 in Pa that the moments weight.
         loads: (K, 3) ``(N [N], M_y [N·m], M_z [N·m])`` of every member.
-        m0, m2: (K, 6) written: the moments about the origin and about the normal-force centre.
-        sol: (K, 5) written: ``(ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``; meaningless where the section is
-            degenerate (the caller checks m0 and m2: :func:`taichi_bone.beam.check_section_constants`).
-        fields: (4, K, n) written: ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
+        nodes: (8, K, n) written, rows :data:`NODE_ROWS`: C1111, C1122, C1133, W (:func:`homogenise`'s ``out``,
+            GPa), then ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
+        sect: (K, 3, 6) written: ``sect[k, SECT_M0]`` and ``sect[k, SECT_M2]`` the moments about the origin and
+            about the normal-force centre, ``sect[k, SECT_SOL, :5] = (ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``;
+            the solution is meaningless where the section is degenerate (the caller checks the moments:
+            :func:`taichi_bone.beam.check_section_constants`).
         serial: run every loop on one thread (small sections on the CPU, where a parallel loop's dispatch costs
             more than its work; see :func:`serial_for`).
     """
@@ -186,33 +196,45 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
         col, W = _mori_tanaka(fbm[k, i], blocks)
         for q in ti.static(range(3)):
-            hom[q, k, i] = col[q]
-        hom[3, k, i] = W
+            nodes[ROW_C1111 + q, k, i] = col[q]
+        nodes[ROW_W, k, i] = W
         E[k, i] = pa_per_gpa * col[0]
     ti.loop_config(serialize=serial)
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):
-        _chunk_sum(E, y, z, k, c, 0.0, 0.0, partial)
+        s = _chunk_sum(E, yz, k, c, 0.0, 0.0)
+        for q in ti.static(range(N_MOMENTS)):
+            partial[k, c, q] = s[q]
     ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
-        _add_chunks(partial, k, dA, m0)
+        t = _add_chunks(partial, k, dA)
+        for q in ti.static(range(N_MOMENTS)):
+            sect[k, SECT_M0, q] = t[q]
     ti.loop_config(serialize=serial)
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):                  # about the normal-force centre
-        _chunk_sum(E, y, z, k, c, m0[k, 1] / m0[k, 0], m0[k, 2] / m0[k, 0], partial)
+        EA = sect[k, SECT_M0, 0]
+        s = _chunk_sum(E, yz, k, c, sect[k, SECT_M0, 1] / EA, sect[k, SECT_M0, 2] / EA)
+        for q in ti.static(range(N_MOMENTS)):
+            partial[k, c, q] = s[q]
     ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
-        _add_chunks(partial, k, dA, m2)
+        m2 = _add_chunks(partial, k, dA)
+        for q in ti.static(range(N_MOMENTS)):
+            sect[k, SECT_M2, q] = m2[q]
         # ε₁ = N/EA;  [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]  (MODEL_SPEC §8 step 3; twin: beam._solve_system)
-        H_yy, H_zz, H_yz = m2[k, 3], m2[k, 4], m2[k, 5]
+        EA = sect[k, SECT_M0, 0]
+        H_yy, H_zz, H_yz = m2[3], m2[4], m2[5]
         det = H_zz * H_yy - H_yz * H_yz
-        sol[k, 0] = loads[k, 0] / m0[k, 0]
-        sol[k, 1] = (H_yy * loads[k, 1] + H_yz * loads[k, 2]) / det
-        sol[k, 2] = (H_yz * loads[k, 1] + H_zz * loads[k, 2]) / det
-        sol[k, 3] = m0[k, 1] / m0[k, 0]
-        sol[k, 4] = m0[k, 2] / m0[k, 0]
+        sect[k, SECT_SOL, 0] = loads[k, 0] / EA
+        sect[k, SECT_SOL, 1] = (H_yy * loads[k, 1] + H_yz * loads[k, 2]) / det
+        sect[k, SECT_SOL, 2] = (H_yz * loads[k, 1] + H_zz * loads[k, 2]) / det
+        sect[k, SECT_SOL, 3] = sect[k, SECT_M0, 1] / EA
+        sect[k, SECT_SOL, 4] = sect[k, SECT_M0, 2] / EA
+        sect[k, SECT_SOL, 5] = 0.0
     ti.loop_config(serialize=serial)
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
-        eps, sig, psi_t, psi_m = _strain_fields(hom[0, k, i], hom[3, k, i], y[i], z[i], sol, k)
-        fields[0, k, i] = eps
-        fields[1, k, i] = sig
-        fields[2, k, i] = psi_t
-        fields[3, k, i] = psi_m
+        eps, sig, psi_t, psi_m = _strain_fields(nodes[ROW_C1111, k, i], nodes[ROW_W, k, i], yz[0, i], yz[1, i],
+                                                sect, k)
+        nodes[ROW_FIELDS, k, i] = eps
+        nodes[ROW_FIELDS + 1, k, i] = sig
+        nodes[ROW_FIELDS + 2, k, i] = psi_t
+        nodes[ROW_FIELDS + 3, k, i] = psi_m

@@ -259,17 +259,14 @@ class BeamSolver:
         self.K, self.n = int(K), y.shape[0]
         self.loads = loads
         self._kernel = km.beam_solve
-        self._y_m, self._z_m = units.mm_to_m(y), units.mm_to_m(z)
         self._dA_m2 = area / units.MM_PER_M ** 2
-        self._blocks = micromechanics.normal_blocks(micro)
         K, n = self.K, self.n
-        self._hom = np.empty((4, K, n))
-        self._E = np.empty((K, n))
-        self._partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))
-        self._m0 = np.empty((K, km.N_MOMENTS))
-        self._m2 = np.empty((K, km.N_MOMENTS))
-        self._sol = np.empty((K, 5))
-        self._fields = np.empty((4, K, n))
+        self._yz = np.stack([units.mm_to_m(y), units.mm_to_m(z)])
+        self._blocks = micromechanics.normal_blocks(micro)
+        self._E = np.empty((K, n))                                  # scratch
+        self._partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))  # scratch
+        self._nodes = np.empty((len(km.NODE_ROWS), K, n))           # the outputs, read back every solve
+        self._sect = np.empty((K, 3, km.N_MOMENTS))
         self._serial = km.serial_for(K * n)
         self._load_cache: dict = {}
 
@@ -281,6 +278,8 @@ class BeamSolver:
         Raises:
             BadInput: fbm of the wrong shape, non-finite or outside [0, 1]; a degenerate section.
         """
+        from taichi_bone.kernels import mechanics as km
+
         if validate:
             f = _check_fbm(fbm, self.n, batch=True)
         else:
@@ -292,16 +291,17 @@ class BeamSolver:
         key = np.asarray(load_factor, dtype=np.float64).tobytes()
         if key not in self._load_cache:                     # N, M_y, M_z per load factor (a few per run)
             N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
-            self._load_cache[key] = (N, M_y, M_z, np.ascontiguousarray(np.stack([N, M_y, M_z], axis=1)))
-        N, M_y, M_z, loads = self._load_cache[key]
-        self._kernel(f, self._blocks, self._y_m, self._z_m, self._dA_m2, units.PA_PER_GPA, loads, self._hom,
-                     self._E, self._partial, self._m0, self._m2, self._sol, self._fields, self._serial)
-        check_section_constants(self._m0, self._m2)
-        # the result must own its arrays (the buffers are reused): _assemble copies the moments it keeps
-        sol, hom, fields = self._sol.copy(), self._hom.copy(), self._fields.copy()
-        curv = (sol[:, 0], sol[:, 1], sol[:, 2])
-        return _assemble(self._m0, self._m2, sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()), curv, hom[0], hom[3],
-                         fields)
+            self._load_cache[key] = ((N, M_y, M_z), np.ascontiguousarray(np.stack([N, M_y, M_z], axis=1)))
+        (N, M_y, M_z), loads = self._load_cache[key]
+        self._kernel(f, self._blocks, self._yz, self._dA_m2, units.PA_PER_GPA, loads, self._E, self._partial,
+                     self._nodes, self._sect, self._serial)
+        check_section_constants(self._sect[:, km.SECT_M0], self._sect[:, km.SECT_M2])
+        # the result owns its arrays (the buffers are reused); _assemble copies the moments it keeps
+        nodes, sect = self._nodes.copy(), self._sect.copy()
+        sol = sect[:, km.SECT_SOL]
+        return _assemble(sect[:, km.SECT_M0], sect[:, km.SECT_M2], sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()),
+                         (sol[:, 0], sol[:, 1], sol[:, 2]), nodes[km.ROW_C1111], nodes[km.ROW_W],
+                         nodes[km.ROW_FIELDS:km.ROW_FIELDS + 4])
 
 
 def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,

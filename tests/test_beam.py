@@ -277,7 +277,7 @@ def test_reduction_order_is_fixed_chunks():
     y, z = rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n)
     origin = np.array([[0.001, -0.002]])
     out = np.empty((1, km.N_MOMENTS))
-    km.section_moments(E, y, z, origin, 6.4e-7, np.empty((1, km.n_chunks(n), km.N_MOMENTS)), out)
+    km.section_moments(E, np.stack([y, z]), origin, 6.4e-7, np.empty((1, km.n_chunks(n), km.N_MOMENTS)), out)
     total = [0.0] * km.N_MOMENTS
     for c in range(km.n_chunks(n)):
         s = [0.0] * km.N_MOMENTS
