@@ -251,16 +251,21 @@ def bench_precision(env, commit, quick: bool, sim_info: dict | None) -> list:
                  cold_wall_self_s=wall_self)]
 
 
-#: rounds of the grid benchmark: each round runs every grid once (interleaved, so that a slow spell of the host
-#: falls on all grids alike) and every grid reports the median of its rounds
+#: rounds of the grid benchmark: each round runs every grid (interleaved, so that a slow spell of the host falls on
+#: all grids alike) and every grid reports the median of all its runs
 GRID_ROUNDS = 3
+#: wall-time budget of one grid in one round [s]: a grid runs as many times as fit (at least once), so that a short
+#: run (0.09 s at 0.8 mm) gets as many seconds of samples as a long one (4.3 s at 0.1 mm) rather than 3 samples that
+#: a single stall of the host can spoil
+GRID_ROUND_BUDGET_S = 1.0
 
 
 def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
     """The same scenario (40 years) on every grid; cost per RVE-year and integration steps per RVE-year.
 
-    Every grid gets the same statistic: the median wall of ``GRID_ROUNDS`` rounds, each round running every grid
-    once, smallest first (the minimum and every wall are kept in the JSON)."""
+    Every grid gets the same statistic: the median wall of its runs in ``GRID_ROUNDS`` rounds; each round runs every
+    grid, smallest first, as many times as fit in ``GRID_ROUND_BUDGET_S`` (at least once). The minimum, the mean
+    and every wall are kept in the JSON."""
     spacings = (0.8, 0.4) if quick else (0.8, 0.4, 0.2, 0.1)
     years = 0.5 if quick else 40.0
     rounds = 1 if quick else GRID_ROUNDS
@@ -269,9 +274,13 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
     for s in (spacings[0], spacings[-1]):
         _osteoporosis_run(s, 10.0 / _DAYS_PER_YEAR)
     reps = {s: [] for s in spacings}
+    budget = 0.0 if quick else GRID_ROUND_BUDGET_S
     for _ in range(rounds):
         for s in spacings:
+            t0 = time.perf_counter()
             reps[s].append(_osteoporosis_run(s, years))
+            while time.perf_counter() - t0 + reps[s][-1]["wall_s"] <= budget:   # another run still fits
+                reps[s].append(_osteoporosis_run(s, years))
     rows, costs, steps = [], {}, {}
     for s in spacings:
         walls = sorted(x["wall_s"] for x in reps[s])
@@ -284,16 +293,19 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
                          n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
                          compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=per * 1e6, unit="us",
                          note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
-                              f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} interleaved "
-                              f"rounds (min {walls[0] / (r['n_rve'] * years) * 1e6:.2f} us); loss "
+                              f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} runs in "
+                              f"{rounds} interleaved rounds (min {walls[0] / (r['n_rve'] * years) * 1e6:.2f} us, "
+                              f"mean {np.mean(walls) / (r['n_rve'] * years) * 1e6:.2f} us); loss "
                               f"{100 * r['loss']:.4f} %",
                          years=years, loss=r["loss"], active_fraction=r["active_fraction"],
                          steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps[s]],
                          min_us_per_rve_year=walls[0] / (r["n_rve"] * years) * 1e6,
+                         mean_us_per_rve_year=float(np.mean(walls)) / (r["n_rve"] * years) * 1e6,
                          ns_per_rve_step=wall / max(r["rve_steps"], 1) * 1e9))
     vals = list(costs.values())
     spread = (max(vals) - min(vals)) / min(vals)
     mins = [min(x["wall_s"] for x in reps[s]) / (reps[s][0]["n_rve"] * years) for s in spacings]
+    means = [float(np.mean([x["wall_s"] for x in reps[s]])) / (reps[s][0]["n_rve"] * years) for s in spacings]
     sv = list(steps.values())
     # what the finest grid's cost per RVE-year does not explain, per mechanics interval: an estimate of the fixed
     # cost of one interval (launches, mechanics, Python), assuming the finest grid amortises its own
@@ -302,8 +314,10 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
              * 1e3 for s in spacings}
     return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread,
                   "fixed_ms_per_interval_estimate": fixed,
-                  "statistic": f"median of {rounds} interleaved rounds",
+                  "statistic": f"median of all runs in {rounds} interleaved rounds of >= {budget:g} s per grid",
+                  "runs_per_grid": {str(s): len(reps[s]) for s in spacings},
                   "spread_of_minima": (max(mins) - min(mins)) / min(mins),
+                  "spread_of_means": (max(means) - min(means)) / min(means),
                   "steps_per_rve_year": {str(k): v for k, v in steps.items()},
                   "steps_spread": (max(sv) - min(sv)) / min(sv)}
 
@@ -827,7 +841,9 @@ def _targets(summary: dict, quick: bool) -> list:
                             + "; integration steps per RVE-year " + " / ".join(
                                 f"{v:.2f}" for v in g["steps_per_rve_year"].values())
                             + f" (spread {100 * g['steps_spread']:.1f} %); {g['statistic']}; spread of the minima "
-                            f"{100 * g['spread_of_minima']:.1f} %; fixed cost per mechanics interval beyond the finest "
+                            f"{100 * g['spread_of_minima']:.1f} %, of the means {100 * g['spread_of_means']:.1f} %; "
+                            f"runs per grid " + " / ".join(str(v) for v in g["runs_per_grid"].values())
+                            + "; fixed cost per mechanics interval beyond the finest "
                             "grid's rate (estimate) " + " / ".join(
                                 f"{v:.2f}" for v in g["fixed_ms_per_interval_estimate"].values()) + " ms"})
     c = summary.get("calibration")
