@@ -342,18 +342,34 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
     return paths
 
 
+#: the GIF palette is taken from every frame subsampled by this stride in both directions
+GIF_PALETTE_STRIDE = 2
+
+
 def make_gif(frames: Sequence, path, fps: float = 4.0) -> Path:
-    """An animated GIF (looping) from PNG paths of equal size."""
+    """An animated GIF (looping) from PNG paths of equal size, all frames in one 256-colour palette.
+
+    The palette is the fast-octree quantisation of all the frames together (subsampled by
+    :data:`GIF_PALETTE_STRIDE`), and every frame is mapped to it without dithering: a colour keeps its palette
+    entry from frame to frame (no flicker), and the GIF takes about a tenth of the time of a palette per frame
+    (Pillow's median cut, 0.4 s for 21 frames of 460x560). The frames differ from the PNGs by about 1-3 of 255
+    levels on average; the PNGs are the exact pictures.
+    """
     import imageio.v3 as iio
+    from PIL import Image
 
     if not frames:
         raise BadInput("no frames to animate; write some snapshots first")
     imgs = [np.asarray(iio.imread(f))[..., :3] for f in frames]
     shape = imgs[0].shape
-    imgs = [im if im.shape == shape else _pad(im, shape) for im in imgs]
+    imgs = [np.ascontiguousarray(im if im.shape == shape else _pad(im, shape)) for im in imgs]
+    k = GIF_PALETTE_STRIDE
+    sample = Image.fromarray(np.concatenate([im[::k, ::k] for im in imgs], axis=0))
+    palette = sample.quantize(256, method=Image.Quantize.FASTOCTREE)
+    pics = [Image.fromarray(im).quantize(palette=palette, dither=Image.Dither.NONE) for im in imgs]
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(p, np.stack(imgs), extension=".gif", duration=int(1000 / fps), loop=0)
+    pics[0].save(p, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
     return p
 
 

@@ -61,6 +61,26 @@ def test_dump_result_pngs_and_gifs(run_file, tmp_path):
     assert np.abs(gif[0].astype(int) - gif[-1].astype(int)).sum() > 0
 
 
+def test_gif_frames_share_one_palette_and_match_the_pngs(run_file, tmp_path):
+    """make_gif maps every frame to one palette: each frame is within a few levels of its PNG, and a colour
+    keeps its colour from frame to frame."""
+    path, _ = run_file
+    paths = fielddump.dump_result(path, tmp_path / "pics", member=0)
+    frames = sorted(p for p in paths if p.suffix == ".png" and p.parent.name == "mu")
+    gif = fielddump.make_gif(frames, tmp_path / "mu.gif")
+    rgb = iio.imread(gif, index=None)[..., :3].astype(int)
+    pngs = [iio.imread(f)[..., :3].astype(int) for f in frames]
+    assert rgb.shape[0] == len(frames)
+    for got, want in zip(rgb, pngs):
+        assert np.abs(got - want).mean() < 4.0      # a 256-colour palette of antialiased maps
+    # one palette for all frames: where the pictures do not change (axes, colour bar, background) the GIF
+    # frames do not change either (no flicker)
+    static = np.all([np.all(p == pngs[0], axis=-1) for p in pngs], axis=0)
+    assert static.mean() > 0.5
+    for got in rgb[1:]:
+        assert np.array_equal(got[static], rgb[0][static])
+
+
 def test_snapshot_dumper_fixed_limits_and_last_frame(tmp_path):
     sec = disk_section()
     d = fielddump.SnapshotDumper(tmp_path / "live", sec, fbm0=sec.nodes()[0], label="osteoporosis, preset paper")
