@@ -102,15 +102,17 @@ def homogenise(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
 
 
 @ti.func
-def _chunk_sum(E: ti.template(), yz: ti.template(), k, c, y0, z0):
-    """The serial f64 sum of ``E·(1, y', z', y'², z'², y'z')`` over chunk c of member k (``y' = y − y0``)."""
+def _chunk_sum(E: ti.template(), yz: ti.template(), k, c, y0, z0, partial: ti.template()):
+    """``partial[k, c] =`` the serial f64 sum of ``E·(1, y', z', y'², z'², y'z')`` over chunk c of member k
+    (``y' = y − y0``, ``z' = z − z0``)."""
     s = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dt=ti.f64)
     for i in range(c * CHUNK, ti.min((c + 1) * CHUNK, E.shape[1])):   # serial within the chunk
         e = E[k, i]
         yy = yz[0, i] - y0
         zz = yz[1, i] - z0
         s += ti.Vector([e, e * yy, e * zz, e * yy * yy, e * zz * zz, e * yy * zz], dt=ti.f64)
-    return s
+    for q in ti.static(range(N_MOMENTS)):
+        partial[k, c, q] = s[q]
 
 
 @ti.func
@@ -145,9 +147,7 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
         out: (K, 6) written.
     """
     for k, c in ti.ndrange(E.shape[0], partial.shape[1]):
-        s = _chunk_sum(E, yz, k, c, origin[k, 0], origin[k, 1])
-        for q in ti.static(range(N_MOMENTS)):
-            partial[k, c, q] = s[q]
+        _chunk_sum(E, yz, k, c, origin[k, 0], origin[k, 1], partial)
     for k in range(E.shape[0]):
         t = _add_chunks(partial, k, dA)
         for q in ti.static(range(N_MOMENTS)):
@@ -201,9 +201,7 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
         E[k, i] = pa_per_gpa * col[0]
     ti.loop_config(serialize=serial)
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):
-        s = _chunk_sum(E, yz, k, c, 0.0, 0.0)
-        for q in ti.static(range(N_MOMENTS)):
-            partial[k, c, q] = s[q]
+        _chunk_sum(E, yz, k, c, 0.0, 0.0, partial)
     ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
         t = _add_chunks(partial, k, dA)
@@ -212,9 +210,7 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
     ti.loop_config(serialize=serial)
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):                  # about the normal-force centre
         EA = sect[k, SECT_M0, 0]
-        s = _chunk_sum(E, yz, k, c, sect[k, SECT_M0, 1] / EA, sect[k, SECT_M0, 2] / EA)
-        for q in ti.static(range(N_MOMENTS)):
-            partial[k, c, q] = s[q]
+        _chunk_sum(E, yz, k, c, sect[k, SECT_M0, 1] / EA, sect[k, SECT_M0, 2] / EA, partial)
     ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
         m2 = _add_chunks(partial, k, dA)
