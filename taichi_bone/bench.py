@@ -284,45 +284,40 @@ def bench_grid(env, commit, quick: bool) -> tuple[list, dict]:
             reps[s].append(_osteoporosis_run(s, years))
             while time.perf_counter() - t0 + reps[s][-1]["wall_s"] <= budget:   # another run still fits
                 reps[s].append(_osteoporosis_run(s, years))
-    rows, costs, steps = [], {}, {}
+
+    def spread_of(v: dict) -> float:
+        return (max(v.values()) - min(v.values())) / min(v.values())
+
+    rows, costs, steps, mins, means = [], {}, {}, {}, {}
     for s in spacings:
         walls = sorted(x["wall_s"] for x in reps[s])
-        wall = float(np.median(walls))
         r = reps[s][0]
-        per = wall / (r["n_rve"] * years)
-        costs[s] = per
-        steps[s] = r["rve_steps"] / (r["n_rve"] * years)
+        rve_years = r["n_rve"] * years
+        wall = float(np.median(walls))
+        costs[s], mins[s], means[s] = wall / rve_years, walls[0] / rve_years, float(np.mean(walls)) / rve_years
+        steps[s] = r["rve_steps"] / rve_years
         rows.append(_row(env, commit, "grid", f"osteoporosis {years:g} y at {s:g} mm",
                          n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
-                         compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=per * 1e6, unit="us",
+                         compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=costs[s] * 1e6, unit="us",
                          note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
                               f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} runs in "
-                              f"{rounds} interleaved rounds (min {walls[0] / (r['n_rve'] * years) * 1e6:.2f} us, "
-                              f"mean {np.mean(walls) / (r['n_rve'] * years) * 1e6:.2f} us); loss "
-                              f"{100 * r['loss']:.4f} %",
+                              f"{rounds} interleaved rounds (min {mins[s] * 1e6:.2f} us, mean {means[s] * 1e6:.2f} us); "
+                              f"loss {100 * r['loss']:.4f} %",
                          years=years, loss=r["loss"], active_fraction=r["active_fraction"],
                          steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps[s]],
-                         min_us_per_rve_year=walls[0] / (r["n_rve"] * years) * 1e6,
-                         mean_us_per_rve_year=float(np.mean(walls)) / (r["n_rve"] * years) * 1e6,
+                         min_us_per_rve_year=mins[s] * 1e6, mean_us_per_rve_year=means[s] * 1e6,
                          ns_per_rve_step=wall / max(r["rve_steps"], 1) * 1e9))
-    vals = list(costs.values())
-    spread = (max(vals) - min(vals)) / min(vals)
-    mins = [min(x["wall_s"] for x in reps[s]) / (reps[s][0]["n_rve"] * years) for s in spacings]
-    means = [float(np.mean([x["wall_s"] for x in reps[s]])) / (reps[s][0]["n_rve"] * years) for s in spacings]
-    sv = list(steps.values())
     # what the finest grid's cost per RVE-year does not explain, per mechanics interval: an estimate of the fixed
     # cost of one interval (launches, mechanics, Python), assuming the finest grid amortises its own
     finest = costs[spacings[-1]]
     fixed = {str(s): (costs[s] - finest) * reps[s][0]["n_rve"] * years / max(reps[s][0]["mechanics_intervals"], 1)
              * 1e3 for s in spacings}
-    return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread,
+    return rows, {"cost_us_per_rve_year": {str(k): v * 1e6 for k, v in costs.items()}, "spread": spread_of(costs),
                   "fixed_ms_per_interval_estimate": fixed,
                   "statistic": f"median of all runs in {rounds} interleaved rounds of >= {budget:g} s per grid",
                   "runs_per_grid": {str(s): len(reps[s]) for s in spacings},
-                  "spread_of_minima": (max(mins) - min(mins)) / min(mins),
-                  "spread_of_means": (max(means) - min(means)) / min(means),
-                  "steps_per_rve_year": {str(k): v for k, v in steps.items()},
-                  "steps_spread": (max(sv) - min(sv)) / min(sv)}
+                  "spread_of_minima": spread_of(mins), "spread_of_means": spread_of(means),
+                  "steps_per_rve_year": {str(k): v for k, v in steps.items()}, "steps_spread": spread_of(steps)}
 
 
 # ================================================================================================ calibration
