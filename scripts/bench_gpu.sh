@@ -78,7 +78,7 @@ QUICK=()
 BENCH=("$PY" "$ROOT/scripts/bench.py" --arch "$ARCH" "${QUICK[@]}")
 
 # 1. the GPU test tier (on the CPU dry run every test skips cleanly)
-stage tests 120 bash -c "cd / && TAICHI_BONE_TEST_ARCH=$ARCH '$PY' -m pytest -q -m gpu -p no:cacheprovider \
+stage tests 120 bash -c "set -o pipefail; cd / && TAICHI_BONE_TEST_ARCH=$ARCH '$PY' -m pytest -q -m gpu -p no:cacheprovider \
   '$ROOT/tests/test_gpu.py' 2>&1 | tee '$OUT/tests.log'"
 # 2. float64: everything but the CPU baselines
 stage f64 300 "${BENCH[@]}" --precision f64 --only sim,precision,grid,calibration,kernel,peak --out "$OUT/f64"
