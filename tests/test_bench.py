@@ -26,6 +26,7 @@ def quick_report(tmp_path_factory):
     return bench.run_all(quick=True, out=out), out
 
 
+@pytest.mark.slow
 def test_quick_report_structure(quick_report):
     report, out = quick_report
     assert set(report) == {"meta", "rows", "summary", "targets"}
@@ -64,6 +65,7 @@ def test_a_killed_run_keeps_the_groups_it_finished(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("*.part"))
 
 
+@pytest.mark.slow
 def test_quick_report_contents(quick_report):
     report, _ = quick_report
     s = report["summary"]
@@ -111,6 +113,7 @@ def test_quick_report_contents(quick_report):
     assert len(report["targets"]) == 5 and all(not t["applies"] for t in report["targets"])
 
 
+@pytest.mark.slow
 def test_format_report_prints_table(quick_report):
     report, _ = quick_report
     text = bench.format_report(report)

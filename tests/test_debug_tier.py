@@ -13,6 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("TAICHI_BONE_TEST_DEBUG") == "1", reason="already the debug tier")
 def test_kernel_tests_pass_with_bounds_checks(tmp_path):
     files = ["test_beam.py", "test_cells.py", "test_stimulus.py", "test_integrators.py", "test_ros4.py",

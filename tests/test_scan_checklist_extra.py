@@ -97,6 +97,7 @@ def test_fexhip_windows_known_answer():
 # ------------------------------------------------------------------ B1 at native 14 µm
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["young", "elderly"])
 def test_b1_otsu_minus_true_porosity_native_14um(scans14, name):
     """B1: Otsu − true cortical porosity at native 14 µm generation, band ±0.1 pts.

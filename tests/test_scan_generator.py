@@ -244,6 +244,7 @@ def test_unknown_preset():
 # ------------------------------------------------------------------ assets (§6.2)
 
 
+@pytest.mark.slow
 def test_assets_regenerate_bit_for_bit(assets14):
     scans, d = assets14
     for name in scans:
