@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The GPU check of issue 7 in one call on a CUDA machine: the GPU test tier, then `taichi-bone bench --arch cuda`
 # in float64 (its precision group runs the same 40-year case in float32 and reports the error), a float32 pass of
-# the kernel rows, and the SciPy/NumPy baselines last (they run on the CPU). Each stage has its own time limit so
-# that the whole fits a 10-minute call (about 9 minutes at most); a stage that fails or runs out of time does not
+# the kernel rows, the SciPy/NumPy baselines (they run on the CPU), and the end-to-end rows last. Each stage has its
+# own time limit so that the whole fits a 10-minute call (about 9.5 minutes at most); a stage that fails or runs out of time does not
 # stop the next, and every benchmark stage rewrites its report after each group, so a killed stage keeps what it
 # finished. Exit status 0 when every stage passed; 0 with a message on a machine without an NVIDIA GPU.
 #
@@ -14,7 +14,7 @@
 # installed into /tmp/site with the project from this checkout, offline. docs/benchmarks.md (GPU) gives the call.
 #
 # Writes OUT_DIR/tests.log, OUT_DIR/f64/bench.{json,txt}, OUT_DIR/f32/bench.{json,txt} and
-# OUT_DIR/baselines/bench.{json,txt}: 7 files, one folder down.
+# OUT_DIR/baselines/bench.{json,txt}, OUT_DIR/e2e/bench.{json,txt}: 9 files, one folder down.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -78,14 +78,16 @@ QUICK=()
 BENCH=("$PY" "$ROOT/scripts/bench.py" --arch "$ARCH" "${QUICK[@]}")
 
 # 1. the GPU test tier (on the CPU dry run every test skips cleanly)
-stage tests 120 bash -c "set -o pipefail; cd / && TAICHI_BONE_TEST_ARCH=$ARCH '$PY' -m pytest -q -m gpu -p no:cacheprovider \
+stage tests 90 bash -c "set -o pipefail; cd / && TAICHI_BONE_TEST_ARCH=$ARCH '$PY' -m pytest -q -m gpu -p no:cacheprovider \
   '$ROOT/tests/test_gpu.py' 2>&1 | tee '$OUT/tests.log'"
 # 2. float64: everything but the CPU baselines
-stage f64 300 "${BENCH[@]}" --precision f64 --only sim,precision,grid,calibration,kernel,peak --out "$OUT/f64"
+stage f64 240 "${BENCH[@]}" --precision f64 --only sim,precision,grid,calibration,kernel,peak --out "$OUT/f64"
 # 3. float32: the 40-year run, its error against float64, the kernel throughput
-stage f32 90 "${BENCH[@]}" --precision f32 --only sim,precision,kernel --out "$OUT/f32"
+stage f32 75 "${BENCH[@]}" --precision f32 --only sim,precision,kernel --out "$OUT/f32"
 # 4. the NumPy and SciPy baselines against the CUDA kernel (the baselines themselves run on the CPU)
-stage baselines 90 "${BENCH[@]}" --precision f64 --only baselines --out "$OUT/baselines"
+stage baselines 75 "${BENCH[@]}" --precision f64 --only baselines --out "$OUT/baselines"
+# 5. end to end: a worker's start-up and the README main job / the fine-grid run as fresh processes on the GPU
+stage e2e 90 "${BENCH[@]}" --precision f64 --only startup,e2e --out "$OUT/e2e"
 
-echo "bench_gpu: results in $OUT (tests.log, f64/, f32/, baselines/); exit $status"
+echo "bench_gpu: results in $OUT (tests.log, f64/, f32/, baselines/, e2e/); exit $status"
 exit $status

@@ -411,8 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("bench", cmd_bench, "Performance benchmarks (table + JSON).")
     p.add_argument("--out", default="results/bench")
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--only", action="append", default=None, help="run only these benchmark rows")
+    p.add_argument("--quick", action="store_true", help="a reduced version in seconds (smoke test)")
+    p.add_argument("--only", action="append", default=None, metavar="GROUP",
+                   help="run only these benchmark groups (repeatable or comma-separated; an unknown name lists them)")
 
     p = add("config", cmd_config, "Show every configuration key with units and defaults, or the resolved "
                                   "configuration of a case.", (common, cfgp))

@@ -1,297 +1,70 @@
-"""Field pictures: maps of the section per mechanics interval, and an animated GIF of a run.
+"""Dumping a run's fields as pictures: maps per mechanics interval while it runs, or of a result file, and one
+animated GIF per field (the drawing itself lives in :mod:`taichi_bone.maps`).
 
-Every map is drawn in the model frame (MODEL_SPEC §1): horizontal axis z (medio-lateral, + lateral),
-vertical axis y (antero-posterior, + anterior), both in mm. Each map shows the section outline (the
-sub-periosteal mask), the neutral axis (the ε_xx = 0 contour, dashed; paper Fig. 5c) and the normal force
-centre (+) when they are known, with a colour bar whose limits are FIXED for the whole run, so frames can
-be compared and animated (paper Figs. 7-8 show fbm, its change, μ and the turnover χ_BV).
-
-Everything is drawn headless on :class:`matplotlib.figure.Figure` with the Agg canvas; pyplot and its
-global state are never used here.
+:class:`SnapshotDumper` draws in a background process by default, so that the pictures do not hold up the
+simulation (Taichi keeps the GIL during a kernel launch, so a thread would not overlap them); the pictures are
+the same bytes as when drawn in the foreground (``background=False``). matplotlib is imported only where a
+picture is drawn.
 """
 from __future__ import annotations
 
-import math
+import multiprocessing
+import os
+import queue
+import traceback
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection
-from matplotlib.figure import Figure
 
 from .errors import BadInput
 from .section import Section
 
 __all__ = [
     "DEFAULT_FIELDS",
-    "STYLES",
-    "MapStyle",
     "SnapshotDumper",
-    "draw_map",
     "dump_result",
     "dump_snapshot",
-    "make_gif",
     "mechanics_maps",
-    "new_figure",
-    "render_map",
-    "save_figure",
 ]
 
-DAYS_PER_YEAR = 365.0  # MODEL_SPEC §1 (units.DAYS_PER_YEAR; repeated to keep this layer free of model imports)
-
-
-@dataclass(frozen=True)
-class MapStyle:
-    """How one field is drawn: label with units, colour map, fixed limits (None: from the data, once)."""
-
-    label: str
-    cmap: str
-    vmin: float | None
-    vmax: float | None
-    symmetric: bool = False  # limits ±max|value| when taken from the data
-
-
-STYLES: dict[str, MapStyle] = {
-    "fbm": MapStyle("bone matrix volume fraction f_bm (-)", "viridis", 0.0, 1.0),
-    "fbm_change": MapStyle("change of f_bm since t = 0 (-)", "RdBu", -0.3, 0.3, symmetric=True),
-    "mu": MapStyle("mechanical stimulus μ (-)", "RdBu", -1.0, 1.0, symmetric=True),
-    "mu_micro": MapStyle("μ from the microscopic SED (-)", "RdBu", -1.0, 1.0, symmetric=True),
-    "mu_tissue": MapStyle("μ from the tissue SED (-)", "RdBu", -1.0, 1.0, symmetric=True),
-    "chi_per_day": MapStyle("turnover χ_BV (1/day)", "magma", 0.0, None),
-    "psi_micro_GPa": MapStyle("bone matrix SED Ψ_micro (GPa)", "inferno", 0.0, None),
-    "psi_tissue_GPa": MapStyle("tissue SED Ψ_tissue (GPa)", "inferno", 0.0, None),
-    "eps_xx": MapStyle("axial strain ε_xx (-)", "PuOr", None, None, symmetric=True),
-    "sigma_xx_GPa": MapStyle("axial stress σ_xx (GPa)", "PuOr", None, None, symmetric=True),
-    "C1111_GPa": MapStyle("tissue stiffness C_1111 (GPa)", "cividis", 0.0, None),
-    "W_micro_GPa": MapStyle("Ψ_micro / ε_xx² (GPa)", "cividis", 0.0, None),
-    "OCp_pM": MapStyle("precursor osteoclasts OCp (pM)", "Purples", 0.0, None),
-    "OCa_pM": MapStyle("active osteoclasts OCa (pM)", "Purples", 0.0, None),
-    "OBp_pM": MapStyle("precursor osteoblasts OBp (pM)", "Greens", 0.0, None),
-    "OBa_pM": MapStyle("active osteoblasts OBa (pM)", "Greens", 0.0, None),
-}
+DAYS_PER_YEAR = 365.0  # docs/model.md §1 (units.DAYS_PER_YEAR; repeated to keep this layer free of model imports)
 
 #: Fields pictured per interval: fbm, its change, μ (micro and tissue where stored), turnover.
 DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", "mu_micro", "mu_tissue", "chi_per_day")
 
-FIGSIZE = (5.6, 4.6)
-DPI = 100
-
-
-def style_for(name: str) -> MapStyle:
-
-
-    """The :class:`MapStyle` of a field name (a neutral style for unknown names)."""
-    return STYLES.get(name, MapStyle(name, "viridis", None, None))
-
-
-def new_figure(figsize=FIGSIZE, dpi: int = DPI, layout: str | None = "constrained") -> Figure:
-    """A Figure on the Agg canvas (no pyplot, no global state)."""
-    fig = Figure(figsize=figsize, dpi=dpi, layout=layout)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def save_figure(fig: Figure, path, caption: str = "") -> Path:
-    """Save ``fig`` as PNG (fixed size: no tight bounding box) with the caption in the PNG metadata."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"Software": "taichi-bone"}
-    if caption:
-        meta["Description"] = caption
-    fig.savefig(p, format="png", metadata=meta, facecolor="white")
-    return p
-
-
-def nice_limit(x: float) -> float:
-    """Round ``x > 0`` up to 1, 2, 2.5 or 5 times a power of ten (colour-bar limits)."""
-    if not (x > 0 and math.isfinite(x)):
-        return 1.0
-    e = math.floor(math.log10(x))
-    for m in (1.0, 2.0, 2.5, 5.0, 10.0):
-        if x <= m * 10 ** e * (1 + 1e-12):
-            return m * 10 ** e
-    return 10.0 ** (e + 1)
-
-
-def limits_from_data(name: str, values: np.ndarray) -> tuple[float, float]:
-    """Fixed (vmin, vmax) for ``name``: the style's fixed limits, the missing ones from ``values``."""
-    st = style_for(name)
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if st.vmin is not None and st.vmax is not None:
-        return st.vmin, st.vmax
-    if v.size == 0:
-        return (st.vmin if st.vmin is not None else 0.0), (st.vmax if st.vmax is not None else 1.0)
-    if st.symmetric:
-        m = nice_limit(float(np.abs(v).max()))
-        return -m, m
-    lo = st.vmin if st.vmin is not None else -nice_limit(-float(v.min())) if v.min() < 0 else 0.0
-    hi = st.vmax if st.vmax is not None else nice_limit(float(v.max())) if v.max() > 0 else 1.0
-    return lo, hi
-
-
-def _grid(section: Section, values) -> np.ndarray:
-    a = np.asarray(values, dtype=np.float64)
-    if a.shape == section.shape:
-        return a
-    n = int(section.mask.sum())
-    if a.shape == (n,):
-        return section.scatter(a)
-    raise BadInput(f"a field to picture must be (n,) = ({n},) node values or a (ny, nz) = {section.shape} grid, "
-                   f"got shape {a.shape}")
-
-
-def outline_segments(section: Section) -> np.ndarray:
-    """(m, 2, 2) segments ``[(z, y), (z, y)]`` (mm) of the pixel edges between inside and outside nodes."""
-    m = np.pad(section.mask, 1, constant_values=False)
-    h = section.spacing_mm
-    segs = []
-    # horizontal edges: between rows i-1 and i (padded indices), vertical edges: between columns j-1 and j
-    di = m[1:, 1:-1] != m[:-1, 1:-1]            # (ny+1, nz)
-    for i, j in zip(*np.nonzero(di)):
-        yy = section.y0_mm + (i - 0.5) * h
-        z0 = section.z0_mm + (j - 0.5) * h
-        segs.append([(z0, yy), (z0 + h, yy)])
-    dj = m[1:-1, 1:] != m[1:-1, :-1]            # (ny, nz+1)
-    for i, j in zip(*np.nonzero(dj)):
-        zz = section.z0_mm + (j - 0.5) * h
-        y0 = section.y0_mm + (i - 0.5) * h
-        segs.append([(zz, y0), (zz, y0 + h)])
-    return np.asarray(segs, dtype=np.float64).reshape(-1, 2, 2)
-
-
-def draw_map(ax, section: Section, grid, *, name: str = "", vmin: float | None = None, vmax: float | None = None,
-             cmap: str | None = None, label: str | None = None, eps_xx=None, nc_mm=None, colorbar: bool = True):
-    """Draw one field of the section on ``ax`` (z horizontal, y vertical, mm) and return the image.
-
-    Args:
-        ax: a matplotlib Axes.
-        section: the section (geometry and outline).
-        grid: (ny, nz) grid or (n,) node values.
-        name: field name (picks the style of :data:`STYLES`).
-        vmin, vmax, cmap, label: override the style.
-        eps_xx: (ny, nz) or (n,) axial strain; its zero contour is drawn as the neutral axis.
-        nc_mm: (y, z) of the normal force centre (mm), marked with +.
-        colorbar: add a colour bar with the label.
-    """
-    st = style_for(name)
-    g = _grid(section, grid)
-    lo, hi = limits_from_data(name, g) if vmin is None or vmax is None else (vmin, vmax)
-    lo = vmin if vmin is not None else lo
-    hi = vmax if vmax is not None else hi
-    h = section.spacing_mm
-    ny, nz = section.shape
-    y = section.y0_mm + h * np.arange(ny)
-    z = section.z0_mm + h * np.arange(nz)
-    extent = (z[0] - h / 2, z[-1] + h / 2, y[0] - h / 2, y[-1] + h / 2)
-    masked = np.ma.masked_invalid(g)
-    im = ax.imshow(masked, origin="lower", extent=extent, cmap=cmap or st.cmap, vmin=lo, vmax=hi,
-                   interpolation="nearest")
-    ax.add_collection(LineCollection(outline_segments(section), colors="k", linewidths=0.9))
-    if eps_xx is not None:
-        e = _grid(section, eps_xx)
-        fin = e[np.isfinite(e)]
-        if fin.size and fin.min() < 0 < fin.max():
-            ax.contour(z, y, np.ma.masked_invalid(e), levels=[0.0], colors="k", linewidths=1.0,
-                       linestyles="--")
-    if nc_mm is not None and all(np.isfinite(nc_mm)):
-        ax.plot([nc_mm[1]], [nc_mm[0]], marker="+", color="k", ms=9, mew=1.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("z, medio-lateral (mm, + lateral)")
-    ax.set_ylabel("y, antero-posterior (mm, + anterior)")
-    if colorbar:
-        extend = "neither"
-        fin = g[np.isfinite(g)]
-        if fin.size:
-            extend = {(False, False): "neither", (True, False): "min", (False, True): "max",
-                      (True, True): "both"}[(bool(fin.min() < lo), bool(fin.max() > hi))]
-        ax.figure.colorbar(im, ax=ax, label=label or st.label, extend=extend, shrink=0.9)
-    return im
-
-
-def render_map(path, section: Section, grid, *, name: str = "", title: str = "", caption: str = "",
-               **kw) -> Path:
-    """One map (see :func:`draw_map`) as a fixed-size PNG; returns its path.
-
-    A fixed layout (no constrained layout, which took half the rendering time) keeps per-interval dumps cheap.
-    """
-    fig = new_figure(layout=None)
-    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
-    ax = fig.add_subplot()
-    draw_map(ax, section, grid, name=name, **kw)
-    if title:
-        ax.set_title(title, fontsize=10)
-    return save_figure(fig, path, caption or title)
-
-
-class MapAnimator:
-    """Frames of one field on a fixed figure, rendered by blitting.
-
-    The axes, outline style, labels and colour bar (fixed limits) are drawn once; each frame restores that
-    background and draws only the image, the outline, the neutral axis, the NC marker and the title, about
-    ten times faster than drawing a new figure per frame (what makes per-interval dumps cheap).
-    """
-
-    def __init__(self, section: Section, name: str, vmin: float, vmax: float, first_grid):
-        self.section = section
-        fig = new_figure(layout=None)
-        fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
-        ax = fig.add_subplot()
-        self.im = draw_map(ax, section, first_grid, name=name, vmin=vmin, vmax=vmax)
-        self.outline = ax.collections[0]
-        self.title = ax.set_title("", fontsize=10)
-        (self.nc,) = ax.plot([np.nan], [np.nan], marker="+", color="k", ms=9, mew=1.5)
-        for artist in (self.im, self.outline, self.title, self.nc):
-            artist.set_animated(True)
-        self.fig, self.ax = fig, ax
-        h = section.spacing_mm
-        ny, nz = section.shape
-        self.y = section.y0_mm + h * np.arange(ny)
-        self.z = section.z0_mm + h * np.arange(nz)
-        fig.canvas.draw()
-        self.background = fig.canvas.copy_from_bbox(fig.bbox)
-
-    def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None) -> Path:
-        """Write one frame as PNG and return its path."""
-        import imageio.v3 as iio
-
-        canvas, ax = self.fig.canvas, self.ax
-        canvas.restore_region(self.background)
-        self.im.set_data(np.ma.masked_invalid(_grid(self.section, grid)))
-        ax.draw_artist(self.im)
-        ax.draw_artist(self.outline)
-        if eps_xx is not None:
-            e = _grid(self.section, eps_xx)
-            fin = e[np.isfinite(e)]
-            if fin.size and fin.min() < 0 < fin.max():
-                cs = ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k",
-                                linewidths=1.0, linestyles="--")
-                ax.draw_artist(cs)
-                cs.remove()
-        if nc_mm is not None and all(np.isfinite(nc_mm)):
-            self.nc.set_data([nc_mm[1]], [nc_mm[0]])
-            ax.draw_artist(self.nc)
-        self.title.set_text(title)
-        ax.draw_artist(self.title)
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        iio.imwrite(p, np.asarray(canvas.buffer_rgba())[..., :3].copy(), extension=".png")
-        return p
+#: a :class:`SnapshotDumper` draws in this many background processes at most (one per core; each takes whole
+#: fields, so that its frames are those drawn in the foreground)
+PICTURE_PROCESSES = 2
+#: a :class:`SnapshotDumper` keeps its frames in memory for the GIFs up to this many bytes, then reads them back
+GIF_MEMORY_BYTES = 256 * 2 ** 20
 
 
 def _time_label(t_day: float) -> str:
     return f"t = {t_day / DAYS_PER_YEAR:.2f} yr ({t_day:g} d)"
 
 
+def _as_grid(section: Section, values) -> np.ndarray:
+    from .maps import as_grid
+    return as_grid(section, values)
+
+
 def _derive(section: Section, fields: Mapping[str, Any], fbm0) -> dict:
     """The fields as (ny, nz) grids, plus ``fbm_change = fbm - fbm0`` when it can be formed."""
-    out = {n: _grid(section, v) for n, v in fields.items()}
+    out = {n: _as_grid(section, v) for n, v in fields.items()}
     if "fbm" in out and fbm0 is not None and "fbm_change" not in out:
-        out["fbm_change"] = out["fbm"] - _grid(section, fbm0)
+        out["fbm_change"] = out["fbm"] - _as_grid(section, fbm0)
     return out
+
+
+def _pictured(data: Mapping[str, np.ndarray], names: Sequence[str]) -> list[str]:
+    """The names of ``names`` that ``data`` holds with at least one finite value (the maps drawn)."""
+    return [n for n in names if n in data and np.isfinite(np.asarray(data[n], dtype=np.float64)).any()]
+
+
+def _frame_path(out_dir: Path, name: str, tag: str) -> Path:
+    return Path(out_dir) / name / f"{name}_{tag}.png"
 
 
 def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[str, Any], *, fbm0=None,
@@ -318,20 +91,17 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
     Returns:
         The PNG paths written.
     """
-    out = Path(out_dir)
+    from .maps import MapAnimator, limits_from_data, render_map
+
     data = _derive(section, fields, section.fbm if fbm0 is None else fbm0)
     eps = data.get("eps_xx")
     paths = []
     tag = f"{index:04d}" if index is not None else f"{time_day:010.2f}d"
-    for name in names:
-        if name not in data:
-            continue
-        g = _grid(section, data[name])
-        if not np.isfinite(g).any():
-            continue
+    for name in _pictured(data, names):
+        g = data[name]
         lo, hi = (limits or {}).get(name) or limits_from_data(name, g)
         title = f"{name}  {_time_label(time_day)}" + (f"\n{label}" if label else "")
-        path = out / name / f"{name}_{tag}.png"
+        path = _frame_path(out_dir, name, tag)
         if animators is None:
             paths.append(render_map(path, section, g, name=name, vmin=lo, vmax=hi, eps_xx=eps, nc_mm=nc_mm,
                                     title=title))
@@ -342,42 +112,52 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
     return paths
 
 
-#: the GIF palette is taken from every frame subsampled by this stride in both directions
-GIF_PALETTE_STRIDE = 2
+class _Painter:
+    """The drawing side of a :class:`SnapshotDumper`: one :class:`~taichi_bone.maps.MapAnimator` per field, the
+    frames written, and the GIFs (from the frames kept in memory, or read back beyond :data:`GIF_MEMORY_BYTES`)."""
+
+    def __init__(self, out_dir, section: Section, label: str):
+        self.out_dir, self.section, self.label = Path(out_dir), section, label
+        self.animators: dict = {}
+        self.frames: dict[str, list[Path]] = {}
+        self.pictures: dict[str, list[np.ndarray]] = {}
+        self.kept = 0
+
+    def paint(self, time_day: float, data: dict, names: Sequence[str], limits: dict, nc, index: int) -> list[Path]:
+        paths = dump_snapshot(self.out_dir, self.section, time_day, data, fbm0=None, index=index, names=names,
+                              limits=limits, nc_mm=nc, label=self.label, animators=self.animators)
+        for p in paths:
+            name = p.parent.name
+            self.frames.setdefault(name, []).append(p)
+            rgb = self.animators[name].last_rgb
+            if self.kept + rgb.nbytes <= GIF_MEMORY_BYTES:
+                self.pictures.setdefault(name, []).append(rgb)
+                self.kept += rgb.nbytes
+        return paths
+
+    def finish(self, fps: float) -> dict[str, Path]:
+        from .maps import make_gif
+        gifs = {}
+        for name, frames in self.frames.items():
+            kept = self.pictures.get(name, [])
+            gifs[name] = make_gif(kept if len(kept) == len(frames) else frames, self.out_dir / f"{name}.gif", fps=fps)
+        return gifs
 
 
-def make_gif(frames: Sequence, path, fps: float = 4.0) -> Path:
-    """An animated GIF (looping) from PNG paths of equal size, all frames in one 256-colour palette.
-
-    The palette is the fast-octree quantisation of all the frames together (subsampled by
-    :data:`GIF_PALETTE_STRIDE`), and every frame is mapped to it without dithering: a colour keeps its palette
-    entry from frame to frame (no flicker), and the GIF takes about a tenth of the time of a palette per frame
-    (Pillow's median cut, 0.4 s for 21 frames of 460x560). The frames differ from the PNGs by about 1-3 of 255
-    levels on average; the PNGs are the exact pictures.
-    """
-    import imageio.v3 as iio
-    from PIL import Image
-
-    if not frames:
-        raise BadInput("no frames to animate; write some snapshots first")
-    imgs = [np.asarray(iio.imread(f))[..., :3] for f in frames]
-    shape = imgs[0].shape
-    imgs = [np.ascontiguousarray(im if im.shape == shape else _pad(im, shape)) for im in imgs]
-    k = GIF_PALETTE_STRIDE
-    sample = Image.fromarray(np.concatenate([im[::k, ::k] for im in imgs], axis=0))
-    palette = sample.quantize(256, method=Image.Quantize.FASTOCTREE)
-    pics = [Image.fromarray(im).quantize(palette=palette, dither=Image.Dither.NONE) for im in imgs]
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    pics[0].save(p, format="GIF", save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
-    return p
-
-
-def _pad(im: np.ndarray, shape) -> np.ndarray:
-    out = np.full(shape, 255, dtype=im.dtype)
-    h, w = min(shape[0], im.shape[0]), min(shape[1], im.shape[1])
-    out[:h, :w] = im[:h, :w]
-    return out
+def _paint_in_background(inbox, outbox, out_dir, section: Section, label: str) -> None:
+    """The background process of a :class:`SnapshotDumper`: paint every message until ``finish``, then answer
+    ``("ok", gifs)`` or ``("error", traceback)``."""
+    painter, error = _Painter(out_dir, section, label), None
+    while True:
+        kind, *args = inbox.get()
+        try:
+            if kind == "finish":
+                outbox.put(("ok", painter.finish(*args)) if error is None else ("error", error))
+                return
+            if error is None:
+                painter.paint(*args)
+        except Exception:    # reported to the dumper's finish(), which raises it in the simulating process
+            error = traceback.format_exc()
 
 
 class SnapshotDumper:
@@ -393,11 +173,14 @@ class SnapshotDumper:
             that has the field and then kept for the whole run.
         every_snapshot: picture every snapshot, not only those right after a mechanics update.
         label: text added to the titles (scenario, preset).
+        background: draw in background processes (the default; up to :data:`PICTURE_PROCESSES`, started here so
+            that their imports overlap the simulation's start), not in the calling one. The pictures are the same
+            bytes either way.
     """
 
     def __init__(self, out_dir, section: Section, fbm0=None, names: Sequence[str] = DEFAULT_FIELDS,
                  member: int = 0, limits: Mapping[str, tuple[float, float]] | None = None,
-                 every_snapshot: bool = False, label: str = ""):
+                 every_snapshot: bool = False, label: str = "", background: bool = True):
         self.out_dir, self.section, self.member = Path(out_dir), section, member
         self.fbm0 = section.fbm if fbm0 is None else fbm0
         self.names, self.every, self.label = tuple(names), every_snapshot, label
@@ -406,7 +189,17 @@ class SnapshotDumper:
         self.count = 0
         self._pending = None
         self.gifs: dict[str, Path] = {}
-        self._animators: dict = {}
+        self._painter, self._workers = None, []
+        if background:
+            ctx = multiprocessing.get_context("spawn")      # a fresh interpreter: no copy of Taichi's threads
+            for i in range(min(PICTURE_PROCESSES, len(self.names), os.cpu_count() or 1)):
+                inbox, outbox = ctx.Queue(), ctx.Queue()
+                proc = ctx.Process(target=_paint_in_background, name=f"taichi-bone pictures {i}", daemon=True,
+                                   args=(inbox, outbox, self.out_dir, section, label))
+                proc.start()
+                self._workers.append((proc, inbox, outbox))
+        else:
+            self._painter = _Painter(self.out_dir, section, label)
 
     def __call__(self, snap) -> list[Path]:
         """Picture ``snap`` (an object with ``time_day``, ``fields`` {name: (K, n)}, ``series`` {name: (K,)}
@@ -419,6 +212,9 @@ class SnapshotDumper:
         return self._dump(snap)
 
     def _dump(self, snap) -> list[Path]:
+        """Send one snapshot to the painter; the paths of its frames (written now, or soon in the background)."""
+        from .maps import limits_from_data
+
         k = self.member
         fields = {n: np.asarray(v)[k] for n, v in snap.fields.items()}
         series = getattr(snap, "series", {}) or {}
@@ -427,12 +223,18 @@ class SnapshotDumper:
             nc = (float(np.asarray(series["y_nc_mm"]).reshape(-1)[k]),
                   float(np.asarray(series["z_nc_mm"]).reshape(-1)[k]))
         data = _derive(self.section, fields, self.fbm0)
-        for name in self.names:
-            if name in data and name not in self.limits and np.isfinite(np.asarray(data[name], float)).any():
+        names = _pictured(data, self.names)
+        for name in names:
+            if name not in self.limits:
                 self.limits[name] = limits_from_data(name, data[name])
-        paths = dump_snapshot(self.out_dir, self.section, float(snap.time_day), data, fbm0=self.fbm0,
-                              index=self.count, names=self.names, limits=self.limits, nc_mm=nc, label=self.label,
-                              animators=self._animators)
+        if self._painter is not None:
+            paths = self._painter.paint(float(snap.time_day), data, names, self.limits, nc, self.count)
+        else:       # field i of self.names goes to process i mod the number of processes
+            for i, (_, inbox, _) in enumerate(self._workers):
+                mine = [n for n in names if self.names.index(n) % len(self._workers) == i]
+                sent = {n: data[n] for n in (*mine, "eps_xx") if n in data}
+                inbox.put(("paint", float(snap.time_day), sent, mine, dict(self.limits), nc, self.count))
+            paths = [_frame_path(self.out_dir, n, f"{self.count:04d}") for n in names]
         for p in paths:
             self.frames.setdefault(p.parent.name, []).append(p)
         self.count += 1
@@ -444,11 +246,37 @@ class SnapshotDumper:
         if self._pending is not None:
             self._dump(self._pending)
             self._pending = None
-        for name, frames in self.frames.items():
-            self.gifs[name] = make_gif(frames, self.out_dir / f"{name}.gif", fps=fps)
+        if self._painter is not None:
+            self.gifs = self._painter.finish(fps)
+        elif self._workers:
+            self.gifs = self._wait(fps)
         if not self.gifs:
             return None
         return self.gifs.get("fbm", next(iter(self.gifs.values())))
+
+    def _wait(self, fps: float) -> dict[str, Path]:
+        """Ask the background processes for the GIFs and wait for them to finish every picture."""
+        workers, self._workers = self._workers, []
+        for _, inbox, _ in workers:
+            inbox.put(("finish", fps))
+        gifs, errors = {}, []
+        for proc, _, outbox in workers:
+            while True:
+                try:
+                    kind, value = outbox.get(timeout=1.0)
+                    break
+                except queue.Empty:
+                    if not proc.is_alive():
+                        kind, value = "error", f"the picture process stopped with exit code {proc.exitcode}"
+                        break
+            proc.join()
+            if kind == "ok":
+                gifs.update(value)
+            else:
+                errors.append(value)
+        if errors:
+            raise RuntimeError(f"drawing the pictures in {self.out_dir} failed:\n{errors[0]}")
+        return {n: gifs[n] for n in self.names if n in gifs}
 
 
 def dump_result(result_path, out_dir, fields: Sequence[str] = DEFAULT_FIELDS, member: int = 0,
@@ -465,6 +293,7 @@ def dump_result(result_path, out_dir, fields: Sequence[str] = DEFAULT_FIELDS, me
     Returns:
         The PNG (and GIF) paths written.
     """
+    from .maps import limits_from_data, make_gif
     from .results import open_result
 
     res = open_result(result_path)
@@ -509,6 +338,8 @@ def mechanics_maps(section: Section, sol, out_dir,
             (attributes or mapping keys).
         out_dir: folder of the PNGs ``mechanics_<name>.png``.
     """
+    from .maps import render_map
+
     get = (lambda k: sol.get(k)) if isinstance(sol, Mapping) else (lambda k: getattr(sol, k, None))
     eps = get("eps_xx")
     y_nc, z_nc = get("y_nc_mm"), get("z_nc_mm")

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BadInput
-from .fielddump import draw_map, limits_from_data, new_figure, nice_limit, save_figure
+from .maps import draw_map, limits_from_data, new_figure, nice_limit, save_figure
 from .section import Section
 
 __all__ = [
@@ -205,7 +205,7 @@ def fig7(section: Section, panels: Sequence[tuple], path, caption: str = "", eps
     Args:
         section: the section (geometry).
         panels: ``(title, grid (ny, nz) or (n,), kind)`` with ``kind`` a field name of
-            :data:`taichi_bone.fielddump.STYLES` (``fbm_change``, ``fbm``, ``mu``, ``chi_per_day``, ...);
+            :data:`taichi_bone.maps.STYLES` (``fbm_change``, ``fbm``, ``mu``, ``chi_per_day``, ...);
             panels of the same kind share their colour limits.
         eps_xx, nc_mm: neutral axis and NC drawn on every map.
     """

@@ -18,7 +18,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-from . import fielddump
+from . import fielddump, maps
 from .errors import BadInput
 from .plots import nc_index
 from .results import Result, open_result
@@ -87,17 +87,17 @@ def build_viewer(res: Result, fig, field: str = "fbm", member: int = 0) -> dict:
         state["field"], state["i"] = name, int(i)
         g = data(name)
         if name not in limits:
-            limits[name] = fielddump.limits_from_data(name, g)
+            limits[name] = maps.limits_from_data(name, g)
         lo, hi = limits[name]
         ax_map.clear()
-        im = fielddump.draw_map(ax_map, section, g[i], name=name, vmin=lo, vmax=hi,
+        im = maps.draw_map(ax_map, section, g[i], name=name, vmin=lo, vmax=hi,
                                 eps_xx=None if eps is None else eps[i],
                                 nc_mm=None if nc is None else nc[i], colorbar=False)
         if "cb" not in cbar:
             cbar["cb"] = fig.colorbar(im, ax=ax_map)
         else:
             cbar["cb"].update_normal(im)
-        cbar["cb"].set_label(fielddump.style_for(name).label)
+        cbar["cb"].set_label(maps.style_for(name).label)
         ax_map.set_title(f"{name}, t = {res.times[i] / 365.0:.2f} yr", fontsize=10)
         row, col, _, _ = nc_index(res, i, member)
         for ax, x, prof, what in ((ax_py, res.y_mm, g[:, :, col], "y (mm), antero-posterior, through the NC"),

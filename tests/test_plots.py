@@ -5,7 +5,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from taichi_bone import fielddump, plots, results, viewer
+from taichi_bone import fielddump, maps, plots, results, viewer
 from taichi_bone.errors import BadInput
 from taichi_bone.section import Section
 from taichi_bone.section import disk_section as _disk
@@ -67,7 +67,7 @@ def test_gif_frames_share_one_palette_and_match_the_pngs(run_file, tmp_path):
     path, _ = run_file
     paths = fielddump.dump_result(path, tmp_path / "pics", member=0)
     frames = sorted(p for p in paths if p.suffix == ".png" and p.parent.name == "mu")
-    gif = fielddump.make_gif(frames, tmp_path / "mu.gif")
+    gif = maps.make_gif(frames, tmp_path / "mu.gif")
     rgb = iio.imread(gif, index=None)[..., :3].astype(int)
     pngs = [iio.imread(f)[..., :3].astype(int) for f in frames]
     assert rgb.shape[0] == len(frames)
@@ -94,6 +94,28 @@ def test_snapshot_dumper_fixed_limits_and_last_frame(tmp_path):
     assert len(d.frames["fbm"]) == 3 and all(check_png(p) is not None for p in d.frames["fbm"])
 
 
+def test_background_pictures_are_the_foreground_bytes(tmp_path):
+    """The dumper's background process writes byte-identical PNGs and GIFs to drawing in the calling process;
+    the frames kept in memory for the GIFs are the PNGs' pixels."""
+    sec = disk_section()
+    snaps = [fake_snapshot(sec, t, mech=m) for t, m in ((0.0, True), (365.0, True), (400.0, False), (730.0, True))]
+    made = {}
+    for mode in ("foreground", "background"):
+        d = fielddump.SnapshotDumper(tmp_path / mode, sec, fbm0=sec.nodes()[0], label="osteoporosis",
+                                     background=mode == "background")
+        for s in snaps:
+            d(s)
+        d.finish()
+        made[mode] = {str(p.relative_to(tmp_path / mode)): p.read_bytes() for p in (tmp_path / mode).rglob("*.*")}
+        assert sum(len(f) for f in d.frames.values()) == 3 * 5 and len(d.gifs) == 5
+    assert sorted(made["foreground"]) == sorted(made["background"])
+    assert all(made["foreground"][k] == made["background"][k] for k in made["foreground"])
+    frames = sorted((tmp_path / "foreground" / "fbm").glob("*.png"))
+    gif_fg = iio.imread(tmp_path / "foreground" / "fbm.gif", index=None)
+    gif_disk = maps.make_gif(frames, tmp_path / "from_disk.gif")
+    assert np.array_equal(iio.imread(gif_disk, index=None), gif_fg)
+
+
 def test_dump_snapshot_and_mechanics_maps(tmp_path):
     sec = disk_section()
     s = fake_snapshot(sec, 10.0, k=1)
@@ -103,16 +125,16 @@ def test_dump_snapshot_and_mechanics_maps(tmp_path):
     for p in ps:
         check_png(p)
     sol = {"eps_xx": s.fields["eps_xx"][0], "psi_micro_GPa": 1e-6 * sec.nodes()[0], "y_nc_mm": 0.0, "z_nc_mm": 0.5}
-    maps = fielddump.mechanics_maps(sec, sol, tmp_path / "mech")
-    assert [p.name for p in maps] == ["mechanics_eps_xx.png", "mechanics_psi_micro_GPa.png"]
+    mech = fielddump.mechanics_maps(sec, sol, tmp_path / "mech")
+    assert [p.name for p in mech] == ["mechanics_eps_xx.png", "mechanics_psi_micro_GPa.png"]
     with pytest.raises(BadInput, match="shape"):
-        fielddump.render_map(tmp_path / "x.png", sec, np.zeros(3))
+        maps.render_map(tmp_path / "x.png", sec, np.zeros(3))
 
 
 def test_outline_follows_pixel_edges():
     sec = Section(fbm=np.array([[np.nan, np.nan, np.nan], [np.nan, 0.5, np.nan], [np.nan, np.nan, np.nan]]),
                   spacing_mm=1.0)
-    segs = fielddump.outline_segments(sec)
+    segs = maps.outline_segments(sec)
     assert segs.shape == (4, 2, 2)
     np.testing.assert_allclose(np.sort(segs.reshape(-1, 2), axis=0)[[0, -1]], [[0.5, 0.5], [1.5, 1.5]])
 
@@ -120,7 +142,7 @@ def test_outline_follows_pixel_edges():
 def test_viewer_widgets_on_an_agg_figure(run_file):
     path, _ = run_file
     res = results.open_result(path)
-    fig = fielddump.new_figure(figsize=(12, 6.5), layout=None)
+    fig = maps.new_figure(figsize=(12, 6.5), layout=None)
     v = viewer.build_viewer(res, fig, member=0)
     assert "fbm_change" in v["fields"] and "psi_tissue_GPa" not in v["fields"]
     first = np.ma.filled(v["image"]().get_array(), np.nan).copy()
