@@ -8,9 +8,12 @@ picture is drawn.
 """
 from __future__ import annotations
 
-import multiprocessing
 import os
+import pickle
 import queue
+import subprocess
+import sys
+import threading
 import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -37,8 +40,6 @@ DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", "mu_micro", "mu_tissue", "chi_per_d
 #: a :class:`SnapshotDumper` draws in this many background processes at most (one per core; each takes whole
 #: fields, so that its frames are those drawn in the foreground)
 PICTURE_PROCESSES = 2
-#: a :class:`SnapshotDumper` keeps its frames in memory for the GIFs up to this many bytes, then reads them back
-GIF_MEMORY_BYTES = 256 * 2 ** 20
 
 
 def _time_label(t_day: float) -> str:
@@ -114,48 +115,88 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
 
 class _Painter:
     """The drawing side of a :class:`SnapshotDumper`: one :class:`~taichi_bone.maps.MapAnimator` per field, the
-    frames written, and the GIFs (from the frames kept in memory, or read back beyond :data:`GIF_MEMORY_BYTES`)."""
+    frames written and, at the end, one GIF per field."""
 
     def __init__(self, out_dir, section: Section, label: str):
         self.out_dir, self.section, self.label = Path(out_dir), section, label
         self.animators: dict = {}
         self.frames: dict[str, list[Path]] = {}
-        self.pictures: dict[str, list[np.ndarray]] = {}
-        self.kept = 0
 
     def paint(self, time_day: float, data: dict, names: Sequence[str], limits: dict, nc, index: int) -> list[Path]:
         paths = dump_snapshot(self.out_dir, self.section, time_day, data, fbm0=None, index=index, names=names,
                               limits=limits, nc_mm=nc, label=self.label, animators=self.animators)
         for p in paths:
-            name = p.parent.name
-            self.frames.setdefault(name, []).append(p)
-            rgb = self.animators[name].last_rgb
-            if self.kept + rgb.nbytes <= GIF_MEMORY_BYTES:
-                self.pictures.setdefault(name, []).append(rgb)
-                self.kept += rgb.nbytes
+            self.frames.setdefault(p.parent.name, []).append(p)
         return paths
 
     def finish(self, fps: float) -> dict[str, Path]:
         from .maps import make_gif
-        gifs = {}
-        for name, frames in self.frames.items():
-            kept = self.pictures.get(name, [])
-            gifs[name] = make_gif(kept if len(kept) == len(frames) else frames, self.out_dir / f"{name}.gif", fps=fps)
-        return gifs
+        return {name: make_gif(frames, self.out_dir / f"{name}.gif", fps=fps) for name, frames in self.frames.items()}
 
 
-def _paint_in_background(inbox, outbox, out_dir, section: Section, label: str) -> None:
-    """The background process of a :class:`SnapshotDumper`: paint every message until ``finish``, then answer
-    ``("ok", gifs)`` or ``("error", traceback)``."""
-    painter, error = _Painter(out_dir, section, label), None
+class _PictureProcess:
+    """A background painter: ``python -m taichi_bone.fielddump`` (a fresh interpreter, so neither a copy of Taichi's
+    threads nor a re-import of the caller's script), fed pickled messages on its stdin by a thread, so that a full
+    pipe never holds up the simulation; it answers ``finish`` on its stdout."""
+
+    def __init__(self, out_dir: Path, section: Section, label: str):
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])       # this copy of the package, whatever the cwd
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.proc = subprocess.Popen([sys.executable, "-m", "taichi_bone.fielddump"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+        self.outbox: queue.Queue = queue.Queue()
+        self.feeder = threading.Thread(target=self._feed, name="taichi-bone pictures feeder", daemon=True)
+        self.feeder.start()
+        self.send(("start", out_dir, section, label))
+
+    def send(self, message: tuple) -> None:
+        """Queue one message for the process (returns at once)."""
+        self.outbox.put(message)
+
+    def _feed(self) -> None:
+        try:
+            while True:
+                message = self.outbox.get()
+                pickle.dump(message, self.proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                self.proc.stdin.flush()
+                if message[0] == "finish":
+                    self.proc.stdin.close()
+                    return
+        except OSError:      # the process is gone; finish() reports its exit code
+            return
+
+    def finish(self, fps: float) -> tuple[str, Any]:
+        """Ask for the GIFs; ``("ok", {name: gif})`` once every picture is written, or ``("error", text)``."""
+        self.send(("finish", fps))
+        try:
+            reply = pickle.load(self.proc.stdout)
+        except (EOFError, pickle.UnpicklingError):
+            reply = None
+        self.feeder.join()
+        code = self.proc.wait()
+        return reply or ("error", f"the picture process stopped with exit code {code}")
+
+
+def _serve() -> None:
+    """``python -m taichi_bone.fielddump``: paint the messages read from stdin until ``finish``, then answer
+    ``("ok", gifs)`` or ``("error", traceback)`` on stdout (anything else printed goes to stderr)."""
+    reply_to = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    source = sys.stdin.buffer
+    painter, error = None, None
     while True:
-        kind, *args = inbox.get()
+        kind, *args = pickle.load(source)
         try:
             if kind == "finish":
-                outbox.put(("ok", painter.finish(*args)) if error is None else ("error", error))
+                pickle.dump(("ok", painter.finish(*args)) if error is None else ("error", error), reply_to)
+                reply_to.flush()
                 return
             if error is None:
-                painter.paint(*args)
+                if kind == "start":
+                    painter = _Painter(*args)
+                else:
+                    painter.paint(*args)
         except Exception:    # reported to the dumper's finish(), which raises it in the simulating process
             error = traceback.format_exc()
 
@@ -191,13 +232,8 @@ class SnapshotDumper:
         self.gifs: dict[str, Path] = {}
         self._painter, self._workers = None, []
         if background:
-            ctx = multiprocessing.get_context("spawn")      # a fresh interpreter: no copy of Taichi's threads
-            for i in range(min(PICTURE_PROCESSES, len(self.names), os.cpu_count() or 1)):
-                inbox, outbox = ctx.Queue(), ctx.Queue()
-                proc = ctx.Process(target=_paint_in_background, name=f"taichi-bone pictures {i}", daemon=True,
-                                   args=(inbox, outbox, self.out_dir, section, label))
-                proc.start()
-                self._workers.append((proc, inbox, outbox))
+            n = min(PICTURE_PROCESSES, len(self.names), os.cpu_count() or 1)
+            self._workers = [_PictureProcess(self.out_dir, section, label) for _ in range(n)]
         else:
             self._painter = _Painter(self.out_dir, section, label)
 
@@ -230,10 +266,10 @@ class SnapshotDumper:
         if self._painter is not None:
             paths = self._painter.paint(float(snap.time_day), data, names, self.limits, nc, self.count)
         else:       # field i of self.names goes to process i mod the number of processes
-            for i, (_, inbox, _) in enumerate(self._workers):
+            for i, worker in enumerate(self._workers):
                 mine = [n for n in names if self.names.index(n) % len(self._workers) == i]
                 sent = {n: data[n] for n in (*mine, "eps_xx") if n in data}
-                inbox.put(("paint", float(snap.time_day), sent, mine, dict(self.limits), nc, self.count))
+                worker.send(("paint", float(snap.time_day), sent, mine, dict(self.limits), nc, self.count))
             paths = [_frame_path(self.out_dir, n, f"{self.count:04d}") for n in names]
         for p in paths:
             self.frames.setdefault(p.parent.name, []).append(p)
@@ -257,19 +293,9 @@ class SnapshotDumper:
     def _wait(self, fps: float) -> dict[str, Path]:
         """Ask the background processes for the GIFs and wait for them to finish every picture."""
         workers, self._workers = self._workers, []
-        for _, inbox, _ in workers:
-            inbox.put(("finish", fps))
         gifs, errors = {}, []
-        for proc, _, outbox in workers:
-            while True:
-                try:
-                    kind, value = outbox.get(timeout=1.0)
-                    break
-                except queue.Empty:
-                    if not proc.is_alive():
-                        kind, value = "error", f"the picture process stopped with exit code {proc.exitcode}"
-                        break
-            proc.join()
+        for worker in workers:
+            kind, value = worker.finish(fps)
             if kind == "ok":
                 gifs.update(value)
             else:
@@ -353,3 +379,7 @@ def mechanics_maps(section: Section, sol, out_dir,
         paths.append(render_map(Path(out_dir) / f"mechanics_{name}.png", section, v, name=name, eps_xx=eps,
                                 nc_mm=nc, title=title))
     return paths
+
+
+if __name__ == "__main__":
+    _serve()

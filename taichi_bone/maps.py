@@ -46,8 +46,8 @@ __all__ = [
     "write_png",
 ]
 
-#: zlib level of the map PNGs: level 1 writes the same pixels as the default 6 about four times faster, for
-#: files about a third larger (docs/benchmarks.md, pictures)
+#: zlib level of the map PNGs: level 1 writes the same pixels as the default (6) in a third of the time, for files
+#: about 8 % larger (docs/benchmarks.md, end to end)
 PNG_COMPRESS_LEVEL = 1
 
 
@@ -278,7 +278,7 @@ class MapAnimator:
         self.background = fig.canvas.copy_from_bbox(fig.bbox)
 
     def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None) -> Path:
-        """Write one frame as PNG and return its path (its pixels stay in ``last_rgb``, (h, w, 3) uint8)."""
+        """Write one frame as PNG and return its path."""
         canvas, ax = self.fig.canvas, self.ax
         canvas.restore_region(self.background)
         self.im.set_data(np.ma.masked_invalid(as_grid(self.section, grid)))
@@ -297,8 +297,7 @@ class MapAnimator:
             ax.draw_artist(self.nc)
         self.title.set_text(title)
         ax.draw_artist(self.title)
-        self.last_rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
-        return write_png(path, self.last_rgb)
+        return write_png(path, np.asarray(canvas.buffer_rgba())[..., :3].copy())
 
 
 #: the GIF palette is taken from every frame subsampled by this stride in both directions

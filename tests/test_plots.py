@@ -95,8 +95,7 @@ def test_snapshot_dumper_fixed_limits_and_last_frame(tmp_path):
 
 
 def test_background_pictures_are_the_foreground_bytes(tmp_path):
-    """The dumper's background process writes byte-identical PNGs and GIFs to drawing in the calling process;
-    the frames kept in memory for the GIFs are the PNGs' pixels."""
+    """The dumper's background processes write byte-identical PNGs and GIFs to drawing in the calling process."""
     sec = disk_section()
     snaps = [fake_snapshot(sec, t, mech=m) for t, m in ((0.0, True), (365.0, True), (400.0, False), (730.0, True))]
     made = {}
@@ -111,9 +110,19 @@ def test_background_pictures_are_the_foreground_bytes(tmp_path):
     assert sorted(made["foreground"]) == sorted(made["background"])
     assert all(made["foreground"][k] == made["background"][k] for k in made["foreground"])
     frames = sorted((tmp_path / "foreground" / "fbm").glob("*.png"))
-    gif_fg = iio.imread(tmp_path / "foreground" / "fbm.gif", index=None)
-    gif_disk = maps.make_gif(frames, tmp_path / "from_disk.gif")
-    assert np.array_equal(iio.imread(gif_disk, index=None), gif_fg)
+    pictures = [iio.imread(f)[..., :3] for f in frames]      # make_gif takes the pictures or their files alike
+    gif_fg = (tmp_path / "foreground" / "fbm.gif").read_bytes()
+    assert maps.make_gif(pictures, tmp_path / "from_pixels.gif").read_bytes() == gif_fg
+
+
+def test_a_failed_background_picture_is_an_error_at_finish(tmp_path):
+    """A picture the background process cannot write is not lost silently: finish() raises with its reason."""
+    sec = disk_section()
+    (tmp_path / "fbm").write_text("a file where the folder of the fbm frames should go")
+    d = fielddump.SnapshotDumper(tmp_path, sec, names=("fbm",), label="x")
+    d(fake_snapshot(sec, 0.0))
+    with pytest.raises(RuntimeError, match="drawing the pictures in .* failed"):
+        d.finish()
 
 
 def test_dump_snapshot_and_mechanics_maps(tmp_path):
