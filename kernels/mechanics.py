@@ -8,10 +8,9 @@ NumPy twins: :func:`taichi_bone.micromechanics.mori_tanaka` (homogenisation) and
 Batch axis: every per-node array has shape (K, n), for K ensemble members (parameter sets) sharing one
 node list; node coordinates are (n,) and shared. A single section is K = 1.
 
-All arrays are float64 NumPy arrays (or ``ti.ndarray``); the kernels compile once for any (K, n) (:func:`beam_solve`
-once per variant: serial for small sections on the CPU, parallel otherwise; :func:`serial_for`). Every NumPy array
-argument of a launch costs about 8 µs of Python in Taichi 1.7.4, more than the work of a hundred nodes:
-:func:`beam_solve` packs its per-node and per-member outputs into one array each.
+All arrays are float64 NumPy arrays (or ``ti.ndarray``); the kernels compile once for any (K, n). :func:`beam_solve`
+writes its per-node outputs into one array, rows :class:`NodeRow`, and its per-member outputs into another, rows
+:class:`SectRow`; :func:`unpack_nodes` and :func:`unpack_sect` read them back by name.
 
 The simulation uses :func:`beam_solve` (the whole beam solve in one launch); :func:`homogenise` and
 :func:`section_moments` are its stages on their own, for tests and diagnostics.
@@ -20,25 +19,56 @@ Reductions are bitwise reproducible run to run and for any thread count: the nod
 fixed-size chunks of :data:`CHUNK` nodes; each (member, chunk) pair is summed serially in f64 by one
 thread, then each member's chunk sums are added serially in chunk order. No atomics.
 """
+from enum import IntEnum
+from typing import NamedTuple
+
+import numpy as np
 import taichi as ti
 
 #: Nodes per reduction chunk (fixed, so that the summation order never depends on the machine).
 CHUNK = 256
 #: Number of section moments returned by :func:`section_moments`.
 N_MOMENTS = 6
-#: Rows of the per-node output ``nodes`` (8, K, n) of :func:`beam_solve`: the first Mandel column of C_tissue and
-#: the SED coefficient W (GPa), then the strain and stress fields (–, GPa) and the two strain energy densities (GPa).
-NODE_ROWS = ("C1111_GPa", "C1122_GPa", "C1133_GPa", "W_micro_GPa", "eps_xx", "sigma_xx_GPa", "psi_tissue_GPa",
-             "psi_micro_GPa")
-ROW_C1111, ROW_W, ROW_FIELDS = 0, 3, 4
-#: Rows of the per-member output ``sect`` (K, 3, N_MOMENTS) of :func:`beam_solve`: the moments about the origin,
-#: the moments about the normal-force centre, and the solution ``(ε₁, κ₂, κ₃, y_NC, z_NC)`` (the last entry unused).
-SECT_M0, SECT_M2, SECT_SOL = 0, 1, 2
 
-#: On the CPU, sections of at most this many nodes (all members together) run the mechanics loops on one
-#: thread: a parallel loop's dispatch to Taichi's thread pool costs about 0.1 ms on the 2-vCPU benchmark VM,
-#: more than the work of a few thousand nodes (see docs/benchmarks.md).
-SERIAL_MAX_NODES = 32768
+
+class NodeRow(IntEnum):
+    """Rows of the per-node output ``nodes`` (8, K, n) of :func:`beam_solve`: the first Mandel column of C_tissue and
+    the SED coefficient W (GPa), then the strain and stress fields (–, GPa) and the two strain energy densities."""
+
+    C1111_GPa = 0
+    C1122_GPa = 1
+    C1133_GPa = 2
+    W_micro_GPa = 3
+    eps_xx = 4
+    sigma_xx_GPa = 5
+    psi_tissue_GPa = 6
+    psi_micro_GPa = 7
+
+
+class SectRow(IntEnum):
+    """Rows of the per-member output ``sect`` (K, 3, N_MOMENTS) of :func:`beam_solve`: the moments about the origin,
+    the moments about the normal-force centre, and the solution ``(ε₁, κ₂, κ₃, y_NC, z_NC)`` (the last entry unused)."""
+
+    m0 = 0
+    m2 = 1
+    solution = 2
+
+
+NodeFields = NamedTuple("NodeFields", [(r.name, np.ndarray) for r in NodeRow])
+NodeFields.__doc__ = "The rows of :func:`beam_solve`'s ``nodes`` output by name, each (K, n)."
+SectFields = NamedTuple("SectFields", [(r.name, np.ndarray) for r in SectRow])
+SectFields.__doc__ = "The rows of :func:`beam_solve`'s ``sect`` output by name, each (K, N_MOMENTS)."
+
+
+def unpack_nodes(nodes: np.ndarray) -> NodeFields:
+    """The (8, K, n) ``nodes`` output of :func:`beam_solve` as named (K, n) views."""
+    return NodeFields(*(nodes[r] for r in NodeRow))
+
+
+def unpack_sect(sect: np.ndarray) -> SectFields:
+    """The (K, 3, N_MOMENTS) ``sect`` output of :func:`beam_solve` as named (K, N_MOMENTS) views."""
+    return SectFields(*(sect[:, r] for r in SectRow))
+
 
 mat3 = ti.types.matrix(3, 3, ti.f64)
 vec3 = ti.types.vector(3, ti.f64)
@@ -47,13 +77,6 @@ vec3 = ti.types.vector(3, ti.f64)
 def n_chunks(n: int) -> int:
     """Number of reduction chunks for n nodes (the size of axis 1 of the ``partial`` buffer)."""
     return max(1, (int(n) + CHUNK - 1) // CHUNK)
-
-
-def serial_for(n_nodes: int) -> bool:
-    """Whether the mechanics kernels should run serially for ``n_nodes`` (K·n) nodes on the active arch."""
-    from taichi_bone import runtime
-    on_cpu = not (runtime.is_initialised() and runtime.current().arch == "cuda")
-    return bool(on_cpu and n_nodes <= SERIAL_MAX_NODES)
 
 
 @ti.func
@@ -157,8 +180,9 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
 @ti.func
 def _strain_fields(C1111, W, y, z, sect: ti.template(), k):
     """ε_xx, σ_xx, Ψ_tissue, Ψ_micro at one node of member k (MODEL_SPEC §8 step 4, §7)."""
-    eps1, kappa2, kappa3 = sect[k, SECT_SOL, 0], sect[k, SECT_SOL, 1], sect[k, SECT_SOL, 2]
-    eps = eps1 - kappa3 * (y - sect[k, SECT_SOL, 3]) + kappa2 * (z - sect[k, SECT_SOL, 4])    # [P eq. Bernoulli]
+    S = ti.static(SectRow.solution)
+    eps1, kappa2, kappa3, y_nc, z_nc = sect[k, S, 0], sect[k, S, 1], sect[k, S, 2], sect[k, S, 3], sect[k, S, 4]
+    eps = eps1 - kappa3 * (y - y_nc) + kappa2 * (z - z_nc)    # [P eq. Bernoulli]
     # σ_xx = C1111 ε_xx;  Ψ_tissue = ½ C1111 ε_xx² [P eq. macro-sed];  Ψ_micro = W ε_xx² [P eq. micro-sed]
     return eps, C1111 * eps, 0.5 * C1111 * eps * eps, W * eps * eps
 
@@ -172,8 +196,7 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
                E: ti.types.ndarray(dtype=ti.f64, ndim=2),
                partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
                nodes: ti.types.ndarray(dtype=ti.f64, ndim=3),
-               sect: ti.types.ndarray(dtype=ti.f64, ndim=3),
-               serial: ti.template()):
+               sect: ti.types.ndarray(dtype=ti.f64, ndim=3)):
     """The beam solve of MODEL_SPEC §8 in one launch: :func:`homogenise`, :func:`section_moments` about the
     origin and about the normal-force centre ``(m0[1]/m0[0], m0[2]/m0[0])``, the 3x3 system and the strain and
     strain-energy field. NumPy twin: :func:`taichi_bone.beam.solve_beam_numpy`.
@@ -183,54 +206,46 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
         yz, dA, partial: as :func:`section_moments` (m, m²).
         pa_per_gpa: 1e9; E: (K, n) scratch: the modulus C1111 in Pa that the moments weight.
         loads: (K, 3) ``(N [N], M_y [N·m], M_z [N·m])`` of every member.
-        nodes: (8, K, n) written, rows :data:`NODE_ROWS`: C1111, C1122, C1133, W (:func:`homogenise`'s ``out``,
+        nodes: (8, K, n) written, rows :class:`NodeRow`: C1111, C1122, C1133, W (:func:`homogenise`'s ``out``,
             GPa), then ``ε_xx``, ``σ_xx`` (GPa), ``Ψ_tissue`` (GPa), ``Ψ_micro`` (GPa).
-        sect: (K, 3, 6) written: ``sect[k, SECT_M0]`` and ``sect[k, SECT_M2]`` the moments about the origin and
-            about the normal-force centre, ``sect[k, SECT_SOL, :5] = (ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``;
+        sect: (K, 3, 6) written, rows :class:`SectRow`: the moments about the origin and about the normal-force
+            centre, and the solution ``(ε₁, κ₂ [1/m], κ₃ [1/m], y_NC [m], z_NC [m])``;
             the solution is meaningless where the section is degenerate (the caller checks the moments:
             :func:`taichi_bone.beam.check_section_constants`).
-        serial: run every loop on one thread (small sections on the CPU, where a parallel loop's dispatch costs
-            more than its work; see :func:`serial_for`).
     """
-    ti.loop_config(serialize=serial)
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
         col, W = _mori_tanaka(fbm[k, i], blocks)
         for q in ti.static(range(3)):
-            nodes[ROW_C1111 + q, k, i] = col[q]
-        nodes[ROW_W, k, i] = W
+            nodes[NodeRow.C1111_GPa + q, k, i] = col[q]
+        nodes[NodeRow.W_micro_GPa, k, i] = W
         E[k, i] = pa_per_gpa * col[0]
-    ti.loop_config(serialize=serial)
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):
         _chunk_sum(E, yz, k, c, 0.0, 0.0, partial)
-    ti.loop_config(serialize=serial)
     for k in range(fbm.shape[0]):
         t = _add_chunks(partial, k, dA)
         for q in ti.static(range(N_MOMENTS)):
-            sect[k, SECT_M0, q] = t[q]
-    ti.loop_config(serialize=serial)
+            sect[k, SectRow.m0, q] = t[q]
     for k, c in ti.ndrange(fbm.shape[0], partial.shape[1]):                  # about the normal-force centre
-        EA = sect[k, SECT_M0, 0]
-        _chunk_sum(E, yz, k, c, sect[k, SECT_M0, 1] / EA, sect[k, SECT_M0, 2] / EA, partial)
-    ti.loop_config(serialize=serial)
+        EA = sect[k, SectRow.m0, 0]
+        _chunk_sum(E, yz, k, c, sect[k, SectRow.m0, 1] / EA, sect[k, SectRow.m0, 2] / EA, partial)
     for k in range(fbm.shape[0]):
         m2 = _add_chunks(partial, k, dA)
         for q in ti.static(range(N_MOMENTS)):
-            sect[k, SECT_M2, q] = m2[q]
+            sect[k, SectRow.m2, q] = m2[q]
         # ε₁ = N/EA;  [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]  (MODEL_SPEC §8 step 3; twin: beam._solve_system)
-        EA = sect[k, SECT_M0, 0]
+        EA = sect[k, SectRow.m0, 0]
         H_yy, H_zz, H_yz = m2[3], m2[4], m2[5]
         det = H_zz * H_yy - H_yz * H_yz
-        sect[k, SECT_SOL, 0] = loads[k, 0] / EA
-        sect[k, SECT_SOL, 1] = (H_yy * loads[k, 1] + H_yz * loads[k, 2]) / det
-        sect[k, SECT_SOL, 2] = (H_yz * loads[k, 1] + H_zz * loads[k, 2]) / det
-        sect[k, SECT_SOL, 3] = sect[k, SECT_M0, 1] / EA
-        sect[k, SECT_SOL, 4] = sect[k, SECT_M0, 2] / EA
-        sect[k, SECT_SOL, 5] = 0.0
-    ti.loop_config(serialize=serial)
+        sect[k, SectRow.solution, 0] = loads[k, 0] / EA
+        sect[k, SectRow.solution, 1] = (H_yy * loads[k, 1] + H_yz * loads[k, 2]) / det
+        sect[k, SectRow.solution, 2] = (H_yz * loads[k, 1] + H_zz * loads[k, 2]) / det
+        sect[k, SectRow.solution, 3] = sect[k, SectRow.m0, 1] / EA
+        sect[k, SectRow.solution, 4] = sect[k, SectRow.m0, 2] / EA
+        sect[k, SectRow.solution, 5] = 0.0
     for k, i in ti.ndrange(fbm.shape[0], fbm.shape[1]):
-        eps, sig, psi_t, psi_m = _strain_fields(nodes[ROW_C1111, k, i], nodes[ROW_W, k, i], yz[0, i], yz[1, i],
-                                                sect, k)
-        nodes[ROW_FIELDS, k, i] = eps
-        nodes[ROW_FIELDS + 1, k, i] = sig
-        nodes[ROW_FIELDS + 2, k, i] = psi_t
-        nodes[ROW_FIELDS + 3, k, i] = psi_m
+        eps, sig, psi_t, psi_m = _strain_fields(nodes[NodeRow.C1111_GPa, k, i], nodes[NodeRow.W_micro_GPa, k, i],
+                                                yz[0, i], yz[1, i], sect, k)
+        nodes[NodeRow.eps_xx, k, i] = eps
+        nodes[NodeRow.sigma_xx_GPa, k, i] = sig
+        nodes[NodeRow.psi_tissue_GPa, k, i] = psi_t
+        nodes[NodeRow.psi_micro_GPa, k, i] = psi_m

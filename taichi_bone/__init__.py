@@ -2,14 +2,9 @@
 model of bone remodelling at the human femoral mid-shaft, on Taichi kernels.
 
 Importing the package never initialises Taichi; call :func:`taichi_bone.runtime.init` once per
-process (the command line and ``tests/conftest.py`` do). The two environment variables below are
-set before anything imports taichi so that it neither contacts its update server nor prints its
-banner.
+process (the command line and ``tests/conftest.py`` do); it also sets the process environment
+(:func:`taichi_bone.runtime.set_environment`), which importing the package leaves alone.
 """
-import os as _os
-
-_os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-_os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 
 __version__ = "0.1.0"
 

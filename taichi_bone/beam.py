@@ -253,6 +253,8 @@ class BeamSolver:
     def __init__(self, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams, K: int = 1):
         from taichi_bone.kernels import mechanics as km
 
+        from . import runtime
+        runtime.ensure()      # the kernels need an initialised runtime: CPU float64 unless the caller chose one
         y, z, area = _check_coords(y_mm, z_mm, area_mm2)
         if int(K) < 1:
             raise BadInput(f"a beam solve needs at least one fbm field, got K = {K}")
@@ -265,43 +267,31 @@ class BeamSolver:
         self._blocks = micromechanics.normal_blocks(micro)
         self._E = np.empty((K, n))                                  # scratch
         self._partial = np.empty((K, km.n_chunks(n), km.N_MOMENTS))  # scratch
-        self._nodes = np.empty((len(km.NODE_ROWS), K, n))           # the outputs, read back every solve
-        self._sect = np.empty((K, 3, km.N_MOMENTS))
-        self._serial = km.serial_for(K * n)
-        self._load_cache: dict = {}
+        self._nodes = np.empty((len(km.NodeRow), K, n))             # the outputs, read back every solve
+        self._sect = np.empty((K, len(km.SectRow), km.N_MOMENTS))
 
-    def solve(self, fbm, load_factor=1.0, validate: bool = True) -> BeamBatch:
+    def solve(self, fbm, load_factor=1.0) -> BeamBatch:
         """Beam solve of the (K, n) fbm fields (in [0, 1]) under the loads times ``load_factor`` (scalar or (K,);
-        0.2 for microgravity). Returns a :class:`BeamBatch` that owns its arrays. ``validate=False`` skips the
-        value checks of fbm (not its shape), for fbm the cell kernels produced (clipped to [0, 1]).
+        0.2 for microgravity). Returns a :class:`BeamBatch` that owns its arrays.
 
         Raises:
             BadInput: fbm of the wrong shape, non-finite or outside [0, 1]; a degenerate section.
         """
         from taichi_bone.kernels import mechanics as km
 
-        if validate:
-            f = _check_fbm(fbm, self.n, batch=True)
-        else:
-            f = np.ascontiguousarray(fbm, dtype=np.float64)
-            if f.ndim != 2 or f.shape[1] != self.n:
-                raise BadInput(f"fbm must have shape (K, {self.n}), got {f.shape}")
+        f = _check_fbm(fbm, self.n, batch=True)
         if f.shape[0] != self.K:
             raise BadInput(f"this solver takes {self.K} fbm field(s), got {f.shape[0]}")
-        key = np.asarray(load_factor, dtype=np.float64).tobytes()
-        if key not in self._load_cache:                     # N, M_y, M_z per load factor (a few per run)
-            N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
-            self._load_cache[key] = ((N, M_y, M_z), np.ascontiguousarray(np.stack([N, M_y, M_z], axis=1)))
-        (N, M_y, M_z), loads = self._load_cache[key]
+        N, M_y, M_z = _load_vectors(self.loads, load_factor, self.K)
+        loads = np.ascontiguousarray(np.stack([N, M_y, M_z], axis=1))
         self._kernel(f, self._blocks, self._yz, self._dA_m2, units.PA_PER_GPA, loads, self._E, self._partial,
-                     self._nodes, self._sect, self._serial)
-        check_section_constants(self._sect[:, km.SECT_M0], self._sect[:, km.SECT_M2])
-        # the result owns its arrays (the buffers are reused); _assemble copies the moments it keeps
-        nodes, sect = self._nodes.copy(), self._sect.copy()
-        sol = sect[:, km.SECT_SOL]
-        return _assemble(sect[:, km.SECT_M0], sect[:, km.SECT_M2], sol[:, 3:5], (N.copy(), M_y.copy(), M_z.copy()),
-                         (sol[:, 0], sol[:, 1], sol[:, 2]), nodes[km.ROW_C1111], nodes[km.ROW_W],
-                         nodes[km.ROW_FIELDS:km.ROW_FIELDS + 4])
+                     self._nodes, self._sect)
+        # the result owns its arrays (the buffers are reused)
+        nodes, sect = km.unpack_nodes(self._nodes.copy()), km.unpack_sect(self._sect.copy())
+        check_section_constants(sect.m0, sect.m2)
+        return _assemble(sect.m0, sect.m2, sect.solution[:, 3:5], (N, M_y, M_z), tuple(sect.solution[:, :3].T),
+                         nodes.C1111_GPa, nodes.W_micro_GPa,
+                         (nodes.eps_xx, nodes.sigma_xx_GPa, nodes.psi_tissue_GPa, nodes.psi_micro_GPa))
 
 
 def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,

@@ -32,7 +32,7 @@ from scipy.optimize import brentq
 from . import units
 from .errors import BadInput
 from .params import BoneParams, CellParams, ModelParams
-from .stimulus import P_OBp_mech, beta_RANKL_mech
+from .stimulus import KINDS, P_OBp_mech, beta_RANKL_mech
 from .turnover import chi_dome, dome_coefficients
 
 STATE_NAMES = ("OCp", "OCa", "OBp", "OBa", "fbm")
@@ -191,8 +191,9 @@ def pack_parameters(params: ModelParams, PTH_pM: float | None = None, kappa_pM_p
     Args:
         params: the run's parameters.
         PTH_pM: current systemic PTH [pM] (default: ``params.hormones.PTH_normal_pM``).
-        kappa_pM_per_day: κ of the RANKL coupling (default: the selected stimulus' κ, 0 for ``kind='none'``).
-        lambda_: λ of the proliferation coupling (default ``params.stimulus.lambda_``, 0 for ``kind='none'``).
+        kappa_pM_per_day: κ of the RANKL coupling (default: the selected stimulus' κ, 0 for a kind without
+            mechanical feedback, ``none``).
+        lambda_: λ of the proliferation coupling (default ``params.stimulus.lambda_``, 0 for such a kind).
 
     Returns:
         ``(P,)`` float64 with ``P = N_PARAMS``; ensembles stack K rows into ``(K, P)``.
@@ -201,7 +202,7 @@ def pack_parameters(params: ModelParams, PTH_pM: float | None = None, kappa_pM_p
         raise BadInput(f"pack_parameters needs a ModelParams (got {type(params).__name__}); "
                        "build one with taichi_bone.params.preset().")
     c, b = params.cells, params.bone
-    none = params.stimulus.kind == "none"
+    none = not KINDS[params.stimulus.kind].couples
     PTH = params.hormones.PTH_normal_pM if PTH_pM is None else float(PTH_pM)
     kappa = (0.0 if none else params.stimulus.kappa_pM_per_day) if kappa_pM_per_day is None else float(kappa_pM_per_day)
     lam = (0.0 if none else params.stimulus.lambda_) if lambda_ is None else float(lambda_)

@@ -425,7 +425,9 @@ def main(argv=None) -> int:
 
 
     """Entry point of the ``taichi-bone`` console script; returns the exit code (0, 1 or 2)."""
+    from . import runtime
     from .errors import BadInput, UnstableStep
+    runtime.set_environment()       # before anything imports taichi or opens a results file
     ap = build_parser()
     args = ap.parse_args(argv)
     try:

@@ -1,10 +1,9 @@
 """Time integration of the cell ODEs with μ frozen per RVE (MODEL_SPEC §11).
 
-:class:`CellIntegrator` drives the Taichi kernel :func:`taichi_bone.kernels.cells.advance` (one launch per
-call advances every RVE through all its substeps); :func:`advance_numpy` is a vectorised NumPy
-implementation of the same schemes (the kernel's twin, also used by the benchmark).
-
-Schemes (MODEL_SPEC §11):
+:class:`CellIntegrator` drives the Taichi kernels of :mod:`taichi_bone.kernels.schemes` (one launch per call
+advances every RVE through all its steps); :func:`advance_numpy` is a vectorised NumPy implementation of the same
+schemes (the kernels' twin, also used by the benchmark). The schemes, their orders and kinds are the registry
+:data:`taichi_bone.schemes.SCHEMES`:
 
 * ``mprk22``: second-order Patankar-type two-stage scheme, per-variable production P ≥ 0 and
   destruction D ≥ 0, ``y¹ = (yⁿ + dt P(yⁿ)) / (1 + dt D(yⁿ)/yⁿ)``,
@@ -28,9 +27,8 @@ import math
 
 import numpy as np
 
-from taichi_bone.kernels import cells as K
-from taichi_bone.kernels.cells import (
-    ADAPTIVE_SCHEMES,
+from taichi_bone.kernels import schemes as K
+from taichi_bone.kernels.schemes import (
     FLAG_NEGATIVE,
     FLAG_NONFINITE,
     FLAG_STIFF,
@@ -53,13 +51,15 @@ from taichi_bone.kernels.cells import (
     ROS_M,
     ROS_SAFETY,
     ROS_SCALE_FLOOR,
-    SCHEME_CODES,
 )
 
 from . import cells as C
+from . import runtime
+from . import schemes as registry
 from .errors import BadInput, UnstableStep
 
-SCHEMES = tuple(SCHEME_CODES)
+#: the scheme names (registry :data:`taichi_bone.schemes.SCHEMES`)
+SCHEMES = registry.NAMES
 _MAX_SUBSTEPS = 2 ** 27  # flags encode 8·substep + reason in an int32
 #: defaults of the adaptive scheme (NumericsParams.rtol, the absolute tolerance factor, the step budget)
 DEFAULT_RTOL = 1e-6
@@ -83,12 +83,8 @@ def substeps_for(t_span_days: float, dt_day: float) -> tuple[int, float]:
 
 
 def scheme_code(scheme: str) -> int:
-
-
     """The kernel's compile-time code of a scheme name; unknown names raise ``BadInput``."""
-    if scheme not in SCHEME_CODES:
-        raise BadInput(f"unknown integration scheme {scheme!r}; choose one of {list(SCHEMES)}.")
-    return SCHEME_CODES[scheme]
+    return registry.get(scheme).code
 
 
 def _check_inputs(state, mu, member, params_matrix):
@@ -123,7 +119,7 @@ def _raise_unstable(flags: np.ndarray, scheme: str, dt: float, nsteps: int, segm
     where = f" of output span {segment[0] + 1} of {segment[1]}" if segment[1] > 1 else ""
     first = bad[np.argmin(flags[bad] >> 3)]
     k, reason = int(flags[first] >> 3), int(flags[first] & 7)
-    if scheme in ADAPTIVE_SCHEMES:
+    if registry.get(scheme).adaptive:
         why = ("the state became non-finite at every trial step size" if reason & FLAG_NONFINITE
                else f"the step budget ({nsteps}) ran out or the step size fell below 1e-12 of the interval")
         raise UnstableStep(f"adaptive scheme {scheme!r} failed after {k} accepted steps{where} in RVE {first} "
@@ -148,20 +144,22 @@ class CellIntegrator:
 
     Args:
         params_matrix: packed parameters ``(K, P)`` (or one row ``(P,)``) from :func:`taichi_bone.cells.pack_parameters`.
-        scheme: ``"ros4"`` (adaptive, the default of ``NumericsParams``), ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
-        rtol: relative tolerance of the adaptive scheme (ignored by the others).
+        scheme: a name of the registry :data:`taichi_bone.schemes.SCHEMES` (default ``"ros4"``, adaptive).
+        rtol: relative tolerance of an adaptive scheme (ignored by the others).
 
-    Taichi must be initialised (:func:`taichi_bone.runtime.init`) before :meth:`advance` is called.
+    Initialises Taichi (CPU, float64: :func:`taichi_bone.runtime.ensure`) unless the caller did.
     After each call, ``last_steps`` holds the steps of every RVE, ``(n, 2)``: accepted and rejected steps (for
     the fixed-substep schemes the number of substeps and 0). :meth:`advance_segments` advances through several
     output times in one launch.
     """
 
     def __init__(self, params_matrix, scheme: str = "ros4", rtol: float = DEFAULT_RTOL):
+        runtime.ensure()
         self.params = C.check_packed(params_matrix)
         self.scheme = scheme
-        self.code = scheme_code(scheme)
-        self.adaptive = scheme in ADAPTIVE_SCHEMES
+        spec = registry.get(scheme)
+        self.code = spec.code
+        self.adaptive = spec.adaptive
         self.rtol = check_tolerance(rtol)
         self.last_segment_steps: np.ndarray | None = None
         self.last_segment_flags: np.ndarray | None = None
@@ -209,42 +207,29 @@ class CellIntegrator:
         self._run(y, m, mem, np.array([t_span_days], dtype=np.float64), dt, out[None], hstep)
         return out
 
-    def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None, validate: bool = True
-                         ) -> np.ndarray:
+    def advance_segments(self, state, mu, member, spans_days, dt: float, hstep=None) -> np.ndarray:
         """Advance ``state`` through consecutive spans (days) in one launch, with μ frozen, and return the state at
         the end of every span, ``(S, n, 5)``: the output times of one mechanics interval. The result equals S
         calls of :meth:`advance` (bit for bit, ``hstep`` carried between them); ``last_steps`` sums the steps
         over the spans and ``last_segment_steps`` ``(S, n, 2)`` keeps them per span, ``last_hsteps`` ``(S, n)``
         the step proposal of every RVE at the end of every span (``ros4``; ``dt`` for the fixed schemes).
 
-        Arguments as :meth:`advance`; ``state`` is not modified. ``validate=False`` skips the value checks of
-        state, μ and members (not the shapes): for a caller whose state came out of the previous launch (the
-        kernels clip it and flag non-finite values) and whose μ it checked itself, as :class:`Simulation` does.
+        Arguments as :meth:`advance`; ``state`` is not modified.
         """
-        if validate:
-            y, m, mem, _ = _check_inputs(state, mu, member, self.params)
-        else:
-            y, m, mem = state, mu, member
-            n = np.shape(y)[0]
-            if not all(isinstance(a, np.ndarray) and a.flags.c_contiguous and a.shape[:1] == (n,)
-                       for a in (y, m, mem)) or y.dtype != np.float64 or m.dtype != np.float64 \
-                    or mem.dtype != np.int32:
-                raise BadInput("validate=False needs C-contiguous state (n, 5) and mu (n,) float64 arrays and "
-                               "int32 members (n,); pass validate=True to convert them")
+        y, m, mem, _ = _check_inputs(state, mu, member, self.params)
         spans = np.ascontiguousarray(np.atleast_1d(np.asarray(spans_days, dtype=np.float64)))
         out = np.empty((spans.shape[0],) + y.shape)
-        self._run(y, m, mem, spans, dt, out, hstep, check_hstep=validate)
+        self._run(y, m, mem, spans, dt, out, hstep)
         return out
 
-    def _run(self, y, m, mem, spans, dt, out, hstep, check_hstep: bool = True):
+    def _run(self, y, m, mem, spans, dt, out, hstep):
         S, n = out.shape[0], y.shape[0]
         plan = [substeps_for(s, float(dt)) for s in spans.tolist()]          # validates every span and dt
         if self.adaptive:
             if hstep is None:
                 hstep = np.full(n, float(dt))
             elif not (isinstance(hstep, np.ndarray) and hstep.shape == (n,) and hstep.dtype == np.float64
-                      and hstep.flags.c_contiguous
-                      and (not check_hstep or (np.all(np.isfinite(hstep)) and np.all(hstep > 0)))):
+                      and hstep.flags.c_contiguous and np.all(np.isfinite(hstep)) and np.all(hstep > 0)):
                 raise BadInput(f"hstep must be a C-contiguous float64 array of shape ({n},) with finite "
                                "positive steps [day]; start from numpy.full(n, numerics.dt_day).")
             hout = np.empty((S, n))
@@ -252,7 +237,7 @@ class CellIntegrator:
             steps = np.empty((S, n, 2), dtype=np.int32)
             if n > 0:
                 K.advance_adaptive(y, m, mem, self.params, spans, hstep, self.rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
-                                   out, hout, flags, steps, *K.rve_loop(n))
+                                   out, hout, flags, steps)
                 hstep[:] = hout[-1]
             else:
                 out[:] = y
@@ -266,7 +251,7 @@ class CellIntegrator:
                     np.copyto(out[s], prev)
                 steps[s, :, 0] = nsteps
                 if nsteps > 0 and n > 0:
-                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s], *K.rve_loop(n))
+                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s])
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps
@@ -391,8 +376,8 @@ def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: floa
         mu: ``(n,)`` or scalar stimulus; member: ``(n,)`` or scalar member index.
         params_matrix: ``(K, P)`` packed parameters.
         t_span_days, dt: interval [day] and requested substep [day].
-        scheme: ``"ros4"`` (default), ``"mprk22"``, ``"rk4"`` or ``"si_euler"``.
-        rtol: relative tolerance of ``ros4``.
+        scheme: a name of the registry :data:`taichi_bone.schemes.SCHEMES` (default ``"ros4"``).
+        rtol: relative tolerance of an adaptive scheme.
 
     Returns:
         The new state ``(n, 5)``.
@@ -406,7 +391,7 @@ def advance_numpy(state, mu, member, params_matrix, t_span_days: float, dt: floa
     nsteps, dt_eff = substeps_for(float(t_span_days), float(dt))
     rows = prm[mem]
     y = y.copy()
-    if scheme in ADAPTIVE_SCHEMES:
+    if registry.get(scheme).adaptive:
         if nsteps == 0 or y.shape[0] == 0:
             return y
         y, flags, _, _ = _ros4_numpy(y, m, rows, float(t_span_days), np.full(y.shape[0], float(dt)), rtol)

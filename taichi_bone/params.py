@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from . import schemes, stimulus
 from .errors import BadInput
 
 
@@ -153,7 +154,8 @@ class StimulusParams(_Checked):
     """Mechanical stimulus and its coupling to the cells (paper eqs. (mech-stimulus), (kappa_eq),
     (proliferation_eq); MODEL_SPEC §9)."""
 
-    kind: str = param("micro", "-", "Ψ", "[P] bone-matrix (micro) or tissue SED", choices=("none", "micro", "tissue"))
+    kind: str = param("micro", "-", "Ψ", "[P] bone-matrix (micro) or tissue SED", choices=stimulus.NAMES,
+                      doc="; ".join(f"{k.name}: {k.summary}" for k in stimulus.KINDS.values()))
     K_GPa: float = param(1e-6, "GPa", "K", "[P]", **POS)
     kappa_micro_pM_per_day: float = param(18.0, "pM/day", "κ (micro SED)", "[P] paper preset", **NONNEG)
     kappa_tissue_pM_per_day: float = param(19.0, "pM/day", "κ (tissue SED)", "[P] paper preset", **NONNEG)
@@ -161,9 +163,9 @@ class StimulusParams(_Checked):
 
     @property
     def kappa_pM_per_day(self) -> float:
-        """κ of the selected stimulus (0 when ``kind == 'none'``)."""
-        return {"none": 0.0, "micro": self.kappa_micro_pM_per_day,
-                "tissue": self.kappa_tissue_pM_per_day}[self.kind]
+        """κ of the selected stimulus (0 for a kind without mechanical feedback, ``none``)."""
+        field_name = stimulus.KINDS[self.kind].kappa_field
+        return 0.0 if field_name is None else getattr(self, field_name)
 
 
 @dataclass(frozen=True)
@@ -179,10 +181,8 @@ class NumericsParams(_Checked):
     """Time integration (MODEL_SPEC §11)."""
 
     scheme: str = param("ros4", "-", "integrator", "[D] MODEL_SPEC §11 (ros4: this package)",
-                        choices=("mprk22", "rk4", "si_euler", "ros4"),
-                        doc="mprk22: 2nd-order modified Patankar-RK, fixed substep; rk4: explicit check; "
-                            "si_euler: 1st-order semi-implicit Euler (comparison only); ros4 (default): adaptive "
-                            "L-stable 4th-order Rosenbrock to rtol")
+                        choices=schemes.NAMES,
+                        doc="; ".join(f"{s.name}: {s.summary}" for s in schemes.SCHEMES.values()))
     dt_day: float = param(0.25, "day", "Δt (cells)", "[D] fixed substep (ros4: first trial step of each "
                           "interval)", lo=1e-4, hi=5.0)
     rtol: float = param(1e-6, "-", "rtol (cells)", "[D] relative tolerance of ros4 (other schemes ignore it)",

@@ -35,45 +35,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
-# Readers (the viewer, a second process) must be able to open a file that a running simulation holds open.
-os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")
-
 import netCDF4
 import numpy as np
 
 from .errors import BadInput
+from .fields import FIELDS, SERIES
 from .section import Section
 
 __all__ = ["FIELDS", "SERIES", "LastState", "Result", "ResultWriter", "csv_path_for", "guess_units", "open_result"]
-
-#: Snapshot grid variables: name -> (units, long_name).
-FIELDS: dict[str, tuple[str, str]] = {
-    "fbm": ("1", "bone matrix volume fraction"),
-    "OCp_pM": ("pM", "precursor osteoclast density"),
-    "OCa_pM": ("pM", "active osteoclast density"),
-    "OBp_pM": ("pM", "precursor osteoblast density"),
-    "OBa_pM": ("pM", "active osteoblast density"),
-    "mu": ("1", "mechanical stimulus mu = (Psi - Psi0) / (Psi0 + K) of the run's SED"),
-    "mu_micro": ("1", "mechanical stimulus from the microscopic (bone matrix) SED"),
-    "mu_tissue": ("1", "mechanical stimulus from the tissue SED"),
-    "chi_per_day": ("1/day", "turnover rate chi_BV(fbm)"),
-    "psi_micro_GPa": ("GPa", "bone matrix (microscopic) strain energy density"),
-    "psi_tissue_GPa": ("GPa", "tissue strain energy density"),
-    "eps_xx": ("1", "axial tissue strain eps_xx"),
-    "h_day": ("day", "next trial step of the adaptive cell integrator (ros4), restored on resume"),
-}
-
-#: Snapshot series per member: name -> (units, long_name).
-SERIES: dict[str, tuple[str, str]] = {
-    "bone_area_mm2": ("mm2", "total bone area of the section, sum of fbm dA"),
-    "load_factor": ("1", "load factor applied to the normal loads"),
-    "PTH_pM": ("pM", "PTH concentration"),
-    "y_nc_mm": ("mm", "y of the normal force centre"),
-    "z_nc_mm": ("mm", "z of the normal force centre"),
-    "eps1": ("1", "axial strain at the normal force centre"),
-    "kappa2_per_m": ("1/m", "curvature kappa_2 (about y)"),
-    "kappa3_per_m": ("1/m", "curvature kappa_3 (about z)"),
-}
 
 _SUFFIX_UNITS = (("_pM_per_day", "pM/day"), ("_per_pM", "1/pM"), ("_per_day", "1/day"), ("_per_m", "1/m"),
                  ("_pM", "pM"), ("_day", "day"), ("_GPa", "GPa"), ("_mm2", "mm2"), ("_mm", "mm"), ("_N", "N"),

@@ -11,15 +11,25 @@ import os
 import sys
 import threading
 import warnings
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .errors import BadInput
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+#: set by :func:`set_environment` before taichi is imported: no update check, no banner, and results files that a
+#: second process (the viewer) may open while a simulation writes them
+ENVIRONMENT = {"TI_SKIP_VERSION_CHECK": "ON", "ENABLE_TAICHI_HEADER_PRINT": "False", "HDF5_USE_FILE_LOCKING": "FALSE"}
+
+
+def set_environment() -> None:
+    """Set the process environment of :data:`ENVIRONMENT` (values the user already set are kept).
+
+    Called by the entry points (:func:`init`, the command line) before anything imports taichi or opens a results
+    file; the library sets nothing at import.
+    """
+    for key, value in ENVIRONMENT.items():
+        os.environ.setdefault(key, value)
 
 
 @dataclass(frozen=True)
@@ -40,28 +50,6 @@ class RuntimeInfo:
 
 
 _current: RuntimeInfo | None = None
-
-
-_blas_controller = None
-
-
-@contextmanager
-def single_threaded_blas():
-    """Run the block (or, as a decorator, the function) with NumPy's and SciPy's BLAS on one thread.
-
-    The simulation's NumPy work between kernel launches (beam theory, micromechanics, snapshots) is small;
-    with a multi-threaded OpenBLAS, its worker threads keep spinning for a while after every call and take a
-    core away from the next Taichi launch (measured: the 0.8 mm section's cell kernel ran at one-thread speed,
-    369 vs 263 ns per RVE-step). ``threadpoolctl`` sets and restores the limit; results are unchanged.
-    """
-    global _blas_controller
-    from threadpoolctl import ThreadpoolController
-    if _blas_controller is None:
-        import numpy  # noqa: F401  (load the BLAS libraries before the controller looks for them)
-        import scipy.linalg  # noqa: F401
-        _blas_controller = ThreadpoolController()
-    with _blas_controller.limit(limits=1, user_api="blas"):
-        yield
 
 
 def _import_taichi():
@@ -93,12 +81,9 @@ PIN_MIN_CPU_NS = 50_000
 def pin_cpu_workers(n_workers: int) -> tuple:
     """Pin each of Taichi's CPU worker threads to its own CPU (Linux); returns the CPUs, or () when not pinned.
 
-    Why: a kernel launch wakes Taichi's thread pool, and Linux often queues the second worker behind the first on
-    one CPU (a thread that ran within the last 0.5 ms is "cache hot" and not pulled by the idle CPU). For launches
-    of a few milliseconds, the 0.8 mm section's, that worker then starts only when the first has taken all the
-    work: measured on the 2-vCPU benchmark VM, the later worker started 0.9-2.0 ms into a 1-5 ms launch unpinned
-    and 0.05-0.07 ms pinned (a C model of the pool), and the 40-year 0.8 mm run took 95-100 ms pinned against
-    108-130 ms unpinned (docs/benchmarks.md). Long launches are unaffected.
+    Why: Linux may queue a freshly woken second worker behind the first on one CPU, which delays launches of a few
+    milliseconds on an otherwise idle machine (docs/benchmarks.md). Opt-in (``init(pin_threads=True)``), for
+    benchmarks; long launches are unaffected.
 
     The workers are found as the threads that burn CPU while a calibration kernel runs (Taichi does not name
     them). Nothing is pinned unless exactly ``n_workers`` are found and the process may use at least that many
@@ -121,8 +106,7 @@ def pin_cpu_workers(n_workers: int) -> tuple:
             spin(a, 200_000)
         after = _thread_cpu_ns()
         used = {t: after[t] - before.get(t, 0) for t in after if t != main}
-        # a worker queued behind the other still runs a little (0.1-0.3 ms a round under a CPU hog); Taichi's
-        # other threads (compilation) and the idle BLAS threads use none
+        # a queued worker still runs a little each round; Taichi's other threads and the idle BLAS threads use none
         found |= {t for t, v in used.items() if v > PIN_MIN_CPU_NS}
         if len(found) >= n_workers:
             break
@@ -137,24 +121,15 @@ def pin_cpu_workers(n_workers: int) -> tuple:
     return tuple(cpus[:n_workers])
 
 
-def _pin_policy(threads: int | None, pin: bool | None) -> int:
-    """Number of workers to pin (0: none). Default: pin when the pool spans every CPU this process may use (one
-    run owns the machine); a pool limited by ``threads`` (several processes per machine) is left to the OS.
-    ``TAICHI_BONE_PIN_THREADS=0`` or ``1`` overrides the default."""
+def _pin_policy(threads: int | None, pin: bool) -> int:
+    """Number of workers to pin: the pool size when ``pin`` is asked for and there are enough CPUs, else 0."""
     n_cpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     n = n_cpu if threads is None else int(threads)
-    env = os.environ.get("TAICHI_BONE_PIN_THREADS")
-    if pin is None and env is not None:
-        if env not in ("0", "1"):
-            raise BadInput(f"TAICHI_BONE_PIN_THREADS must be 0 or 1, got {env!r}")
-        pin = env == "1"
-    if pin is None:
-        pin = n == n_cpu
     return n if pin and n <= n_cpu else 0
 
 
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, debug: bool = False,
-         offline_cache: bool = True, pin_threads: bool | None = None) -> RuntimeInfo:
+         offline_cache: bool = True, pin_threads: bool = False) -> RuntimeInfo:
     """Initialise Taichi once for this process.
 
     Args:
@@ -164,8 +139,7 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         threads: CPU threads (``None``: all cores).
         debug: bounds-checked field access (slow).
         offline_cache: reuse compiled kernels between processes.
-        pin_threads: pin Taichi's CPU worker threads one per CPU (:func:`pin_cpu_workers`); ``None``: when the
-            pool spans every CPU the process may use (``TAICHI_BONE_PIN_THREADS=0/1`` overrides).
+        pin_threads: pin Taichi's CPU worker threads one per CPU (:func:`pin_cpu_workers`; for benchmarks).
 
     Returns:
         The :class:`RuntimeInfo` of the running backend.
@@ -182,6 +156,7 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
             return _current
         raise RuntimeError(f"Taichi is already initialised as {_current}; a process can initialise it only once "
                            "(re-initialising invalidates compiled kernels). Start a new process.")
+    set_environment()
     ti = _import_taichi()
     fp = ti.f64 if precision == "f64" else ti.f32
     kwargs = dict(default_fp=fp, default_ip=ti.i32, fast_math=False, debug=debug,

@@ -26,11 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import beam as beam_mod
-from . import cells, stimulus
+from . import cells, fields, runtime, stimulus
 from .errors import BadInput
 from .integrators import CellIntegrator
-from .params import PRESET_NOTES, ModelParams
-from .runtime import single_threaded_blas
+from .params import PRESET_NOTES, BoneParams, CellParams, HormoneParams, ModelParams, NumericsParams
 from .scenarios import Scenario
 from .section import Section
 
@@ -73,19 +72,20 @@ class RunRecord:
         return self.bone_area_mm2[:, i]
 
 
-@functools.lru_cache(maxsize=64)
-def _bands_of_row(row_bytes: bytes) -> tuple:
-    return cells.unstable_bands(np.frombuffer(row_bytes, dtype=np.float64))
-
-
 def instability_bands(p: ModelParams) -> tuple[tuple[float, float], ...]:
     """fbm intervals where the calibrated healthy steady state of ``p`` is linearly unstable (computed from the
     Jacobian by :func:`taichi_bone.cells.unstable_bands`; cached per parameter set). Paper preset:
     (0, 1.05e-3) and (0.9807, 1); MODEL_SPEC §11 gives "above about 0.985" for the upper band."""
-    # at μ = 0 and normal PTH neither κ nor λ enters the Jacobian: zero them so that the candidates of a κ or λ
-    # calibration share one cached computation
-    row = cells.pack_parameters(p, None, 0.0, 0.0)
-    return _bands_of_row(np.ascontiguousarray(row, dtype=np.float64).tobytes())
+    return _bands(p.cells, p.bone, p.hormones.PTH_normal_pM, p.numerics.positivity_floor)
+
+
+@functools.lru_cache(maxsize=64)
+def _bands(cell_params: CellParams, bone: BoneParams, PTH_normal_pM: float, floor: float) -> tuple:
+    # keyed on what the Jacobian at μ = 0 and normal PTH depends on (not κ, λ or the loads), so that the candidates
+    # of a κ, λ or PTH calibration share one computation
+    p = ModelParams(cells=cell_params, bone=bone, hormones=HormoneParams(PTH_normal_pM=PTH_normal_pM),
+                    numerics=NumericsParams(positivity_floor=floor))
+    return cells.unstable_bands(cells.pack_parameters(p, None, 0.0, 0.0))
 
 
 class Simulation:
@@ -100,9 +100,9 @@ class Simulation:
         fbm_cap: optional cap on the initial fbm (MODEL_SPEC §11 sensitivity run, e.g. 0.98).
     """
 
-    @single_threaded_blas()
     def __init__(self, section: Section, members: Sequence[ModelParams], scenario: Scenario,
                  labels: Sequence[str] | None = None, fbm_cap: float | None = None):
+        runtime.ensure()      # the kernels need an initialised runtime: CPU float64 unless the caller chose one
         if not members:
             raise BadInput("an ensemble needs at least one parameter set")
         self.members = list(members)
@@ -134,14 +134,15 @@ class Simulation:
         # Reference SEDs: initial fbm, habitual loads (load factor 1) [P eq. mech-stimulus].
         self.psi0 = {}
         self._beam_solvers: dict = {}
-        self._last_beam: list = [None] * self.K
+        self.last_beam: list = [None] * self.K   # the beam solution of every member at its last mechanics update
         self.beam0 = []   # the reference beam solution of every member (t = 0, habitual loads)
         for k in range(self.K):
             sol = self._beam(k, load_factor=1.0, fbm=fbm0)
             self.beam0.append(sol)
-            self.psi0[k] = {"micro": sol.psi_micro_GPa.copy(), "tissue": sol.psi_tissue_GPa.copy()}
+            self.psi0[k] = {kind.name: getattr(sol, kind.sed).copy() for kind in stimulus.COUPLED}
         self.mu = np.zeros((self.K, self.n))          # the stimulus the cells feel (frozen per interval)
-        self.mu_kinds = {"micro": np.zeros((self.K, self.n)), "tissue": np.zeros((self.K, self.n))}  # both, reported
+        # μ of every kind with a SED, whichever drives the cells (reported)
+        self.mu_kinds = {kind.name: np.zeros((self.K, self.n)) for kind in stimulus.COUPLED}
         self._rows0 = [cells.pack_parameters(p) for p in self.members]   # for turnover: kres, kform
         self.scheme = num.scheme
         self.dt_day = num.dt_day
@@ -158,18 +159,18 @@ class Simulation:
         if k not in self._beam_solvers:       # node checks and kernel buffers once per member
             p = self.members[k]
             self._beam_solvers[k] = beam_mod.BeamSolver(self.y_mm, self.z_mm, self.area_mm2, p.micro, p.loads)
-        if fbm is None:   # the state's fbm: the kernels' output, clipped to [0, 1]
-            return self._beam_solvers[k].solve(self.state[k, None, :, 4], load_factor, validate=False).member(0)
-        return self._beam_solvers[k].solve(fbm[None, :], load_factor).member(0)
+        f = self.state[k, None, :, 4] if fbm is None else fbm[None, :]
+        return self._beam_solvers[k].solve(f, load_factor).member(0)
 
     def update_mechanics(self, k: int) -> None:
         """Recompute stiffness, NC, beam solution, SEDs and the frozen stimulus of member ``k`` (MODEL_SPEC §8-§9)."""
         p = self.members[k]
         sol = self._beam(k, self.scenario.load_at(self.t_day))
-        self._last_beam[k] = sol
-        for kind, psi in (("micro", sol.psi_micro_GPa), ("tissue", sol.psi_tissue_GPa)):
-            self.mu_kinds[kind][k] = stimulus.stimulus_mu(psi, self.psi0[k][kind], p.stimulus.K_GPa)
-        self.mu[k] = 0.0 if p.stimulus.kind == "none" else self.mu_kinds[p.stimulus.kind][k]
+        self.last_beam[k] = sol
+        for kind in stimulus.COUPLED:
+            self.mu_kinds[kind.name][k] = stimulus.stimulus_mu(getattr(sol, kind.sed), self.psi0[k][kind.name],
+                                                               p.stimulus.K_GPa)
+        self.mu[k] = self.mu_kinds[p.stimulus.kind][k] if stimulus.KINDS[p.stimulus.kind].couples else 0.0
 
     # ----------------------------------------------------------------------------------------- schedule
     def mechanics_times(self, k: int) -> np.ndarray:
@@ -194,7 +195,8 @@ class Simulation:
         pth = tuple(float(self.scenario.pth_at(self.t_day, p)) for p in self.members)
         if self._integrator_cache is None or self._integrator_cache[0] != pth:   # the current level only
             rows = [cells.pack_parameters(p, PTH_pM=pth_k, kappa_pM_per_day=p.stimulus.kappa_pM_per_day,
-                                          lambda_=p.stimulus.lambda_ if p.stimulus.kind != "none" else 0.0)
+                                          lambda_=p.stimulus.lambda_ if stimulus.KINDS[p.stimulus.kind].couples
+                                          else 0.0)
                     for p, pth_k in zip(self.members, pth)]
             self._integrator_cache = (pth, CellIntegrator(np.stack(rows), self.scheme, rtol=self.rtol))
         return self._integrator_cache[1]
@@ -204,25 +206,14 @@ class Simulation:
         """(K,) total bone area ``Σ fbm ΔA`` over the sub-periosteal domain, marrow included [P §2.7]."""
         return self.state[:, :, 4].sum(axis=1) * self.area_mm2
 
+    def turnover_rate(self) -> np.ndarray:
+        """(K, n) turnover rate χ_BV [1/day] of the current state (without s_f; MODEL_SPEC §4)."""
+        return np.stack([cells.turnover_rate(self.state[k], self._rows0[k]) for k in range(self.K)])
+
     def snapshot(self, mechanics_update: bool) -> Snapshot:
-        f = {name: self.state[:, :, i].copy() for i, name in enumerate(STATE_NAMES) if name != "fbm"}
-        f["fbm"] = self.state[:, :, 4].copy()
-        f["mu"] = self.mu.copy()
-        f["mu_micro"] = self.mu_kinds["micro"].copy()
-        f["mu_tissue"] = self.mu_kinds["tissue"].copy()
-        f["chi_per_day"] = np.stack([cells.turnover_rate(self.state[k], self._rows0[k]) for k in range(self.K)])
-        f["psi_micro_GPa"] = np.stack([b.psi_micro_GPa for b in self._last_beam])
-        f["psi_tissue_GPa"] = np.stack([b.psi_tissue_GPa for b in self._last_beam])
-        f["eps_xx"] = np.stack([b.eps_xx for b in self._last_beam])
-        f["h_day"] = self.hstep.reshape(self.K, self.n).copy()
-        s = {"bone_area_mm2": self.bone_area_mm2(),
-             "load_factor": np.full(self.K, self.scenario.load_at(self.t_day)),
-             "PTH_pM": np.array([self.scenario.pth_at(self.t_day, p) for p in self.members]),
-             "y_nc_mm": np.array([b.y_nc_mm for b in self._last_beam]),
-             "z_nc_mm": np.array([b.z_nc_mm for b in self._last_beam]),
-             "eps1": np.array([b.eps1 for b in self._last_beam]),
-             "kappa2_per_m": np.array([b.kappa2_per_m for b in self._last_beam]),
-             "kappa3_per_m": np.array([b.kappa3_per_m for b in self._last_beam])}
+        """The output fields and series of the current state (registry :mod:`taichi_bone.fields`), as copies."""
+        f = {spec.name: spec.of(self) for spec in fields.NODE_FIELDS}
+        s = {spec.name: spec.of(self) for spec in fields.SERIES_FIELDS}
         return Snapshot(self.t_day, f, s, mechanics_update)
 
     def _n_in_bands(self, high: bool) -> np.ndarray:
@@ -241,7 +232,6 @@ class Simulation:
         return self._n_in_bands(high=False)
 
     # ----------------------------------------------------------------------------------------- loop
-    @single_threaded_blas()
     def run(self, on_snapshot: Callable[[Snapshot], None] | None = None, keep_fields: bool = False,
             progress: Callable[[float, float], None] | None = None, extra_times: Sequence[float] = (),
             start_day: float = 0.0) -> RunRecord:
@@ -313,10 +303,8 @@ class Simulation:
         if not np.isfinite(mu).all():
             raise BadInput("the mechanical stimulus mu is non-finite; check the loads and the stimulus parameters "
                            "(stimulus.K_GPa) of every member")
-        # the state is the kernels' own output (validated at t = 0 and clipped, non-finite values flagged): the
-        # integrator's value checks are skipped
         states = integ.advance_segments(self.state.reshape(-1, 5), mu, self.member_index, spans, self.dt_day,
-                                        hstep=hstep, validate=False)
+                                        hstep=hstep)
         # steps of the slowest RVE in each output span (the critical path; the substeps of a fixed scheme) and of all
         accepted = integ.last_segment_steps[:, :, 0]
         if accepted.size:
@@ -327,14 +315,14 @@ class Simulation:
     def _event(self, t: float, mech: list, start_day: float) -> Snapshot:
         """At an output or mechanics time: update the mechanics of the members due, then the snapshot."""
         updated = False
-        if t < self.scenario.duration_days - 1e-9 or self._last_beam[0] is None:
+        if t < self.scenario.duration_days - 1e-9 or self.last_beam[0] is None:
             for k in range(self.K):
                 if round(float(t), 9) in mech[k] and not (t == start_day and start_day > 0):
                     self.update_mechanics(k)
                     updated = True
         if t == start_day and start_day > 0:
             # resumed: refresh the diagnostic beam fields without changing the restored frozen stimulus
-            self._last_beam = [self._beam(k, self.scenario.load_at(t)) for k in range(self.K)]
+            self.last_beam = [self._beam(k, self.scenario.load_at(t)) for k in range(self.K)]
         return self.snapshot(updated)
 
     def restore(self, t_day: float, fields: dict) -> None:

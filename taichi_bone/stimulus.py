@@ -5,12 +5,53 @@
   ``K = 1e-6 GPa``.
 * ``β_RANKL^mech = −κ μ`` for μ ≤ 0, else 0 [pM/day]; it enters only the numerator of RANKL (MODEL_SPEC §2).
 * ``P_OBp(μ) = P_OBp (1 + min(λ μ, 1))`` for μ > 0, else ``P_OBp`` [1/day] (saturates at ``2 P_OBp``).
+
+:data:`KINDS` is the registry of stimulus kinds (``StimulusParams.kind``): which strain energy density of the beam
+solution feeds μ, and which parameter holds its κ. The parameter checks, the packed parameters and the simulation
+read it; a new kind is one entry here (its SED a field of :class:`taichi_bone.beam.BeamSolution`) and its tests.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import BadInput
+
+
+@dataclass(frozen=True)
+class StimulusKind:
+    """One kind of mechanical stimulus.
+
+    Attributes:
+        name: the value of ``stimulus.kind``.
+        sed: the :class:`~taichi_bone.beam.BeamSolution` field (GPa) whose change gives μ; ``None``: no mechanical
+            feedback (μ = 0, κ = λ = 0).
+        kappa_field: the ``StimulusParams`` field holding κ of this kind (pM/day); ``None`` with ``sed``.
+        summary: what μ is computed from, for the documentation and the long name of the ``mu_<name>`` output
+            field.
+    """
+
+    name: str
+    sed: str | None
+    kappa_field: str | None
+    summary: str
+
+    @property
+    def couples(self) -> bool:
+        """Whether the cells feel this stimulus (κ and λ act)."""
+        return self.sed is not None
+
+
+KINDS: dict[str, StimulusKind] = {k.name: k for k in (
+    StimulusKind("none", None, None, "no mechanical feedback (mu = 0)"),
+    StimulusKind("micro", "psi_micro_GPa", "kappa_micro_pM_per_day", "microscopic (bone matrix) SED"),
+    StimulusKind("tissue", "psi_tissue_GPa", "kappa_tissue_pM_per_day", "tissue SED"),
+)}
+#: the kind names, in registry order
+NAMES = tuple(KINDS)
+#: the kinds with a SED: the simulation computes and reports μ of each of them, whichever drives the cells
+COUPLED = tuple(k for k in KINDS.values() if k.couples)
 
 
 def stimulus_mu(psi_GPa, psi0_GPa, K_GPa: float = 1e-6) -> np.ndarray:

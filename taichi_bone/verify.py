@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as C
-from .integrators import ADAPTIVE_SCHEMES, SCHEMES, CellIntegrator, advance_numpy
+from . import schemes as registry
+from .integrators import SCHEMES, CellIntegrator, advance_numpy
 from .params import preset
 from .reference import reference_final
 
@@ -77,7 +78,7 @@ def error_table(cases=None, schemes=SCHEMES, dts=(1.0, 0.5, 0.25, 0.125), backen
         dref = ref[C.FBM] - y0[C.FBM]
         for scheme in schemes:
             prev = None
-            adaptive = scheme in ADAPTIVE_SCHEMES
+            adaptive = registry.get(scheme).adaptive
             for dt, tol in ([(0.25, t) for t in tols] if adaptive else [(d, math.nan) for d in dts]):
                 status, dfbm, err = "ok", math.nan, math.nan
                 kw = {"rtol": tol} if adaptive else {}

@@ -239,25 +239,6 @@ def test_reductions_bitwise_reproducible():
         assert again.psi_tissue_GPa.tobytes() == ref.psi_tissue_GPa.tobytes()
 
 
-def test_serial_and_parallel_mechanics_loops_agree_bitwise(monkeypatch):
-    """Small sections run the mechanics kernels on one thread (SERIAL_MAX_NODES); the fixed chunk order makes the
-    result independent of that choice, bit for bit."""
-    from taichi_bone.kernels import mechanics as km
-
-    rng = np.random.default_rng(5)
-    n = 5 * km.CHUNK + 3
-    y, z, f = rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), rng.uniform(0, 1, n)
-    assert km.serial_for(n) == (km.SERIAL_MAX_NODES >= n and not _on_cuda())
-    monkeypatch.setattr(km, "SERIAL_MAX_NODES", 10 ** 9)
-    serial = beam.solve_beam(f, y, z, DA, MICRO, LOADS)
-    monkeypatch.setattr(km, "SERIAL_MAX_NODES", 0)
-    assert not km.serial_for(n)
-    parallel = beam.solve_beam(f, y, z, DA, MICRO, LOADS)
-    assert serial.to_json_dict() == parallel.to_json_dict()
-    for k in ("C1111_GPa", "W_micro_GPa", "psi_tissue_GPa", "psi_micro_GPa"):
-        assert getattr(serial, k).tobytes() == getattr(parallel, k).tobytes(), k
-
-
 def _on_cuda() -> bool:
     from taichi_bone import runtime
     return runtime.current().arch == "cuda"
@@ -369,14 +350,14 @@ def test_bad_inputs_raise(solver):
 
 
 def test_beam_solver_reuses_buffers_without_aliasing_its_results():
-    """BeamSolver keeps its kernel buffers and load vectors between solves: every result owns its arrays, and the
-    unvalidated path (fbm straight from the cell kernels) gives the validated result bit for bit."""
+    """BeamSolver keeps its kernel buffers between solves: every result owns its arrays, and a repeated solve gives
+    the first result bit for bit."""
     f0, y, z = _ellipse_section(seed=3)
     solver = beam.BeamSolver(y, z, DA, MICRO, LOADS)
     a = solver.solve(f0[None, :], 1.0)
     a_psi, a_N = a.psi_micro_GPa.copy(), a.N_N.copy()
-    b = solver.solve(np.clip(f0 * 0.9, 0, 1)[None, :], 0.2, validate=False)
-    c = solver.solve(f0[None, :], 1.0, validate=False)
+    b = solver.solve(np.clip(f0 * 0.9, 0, 1)[None, :], 0.2)
+    c = solver.solve(f0[None, :], 1.0)
     assert a.psi_micro_GPa.tobytes() == a_psi.tobytes() and a.N_N.tobytes() == a_N.tobytes()   # not overwritten
     assert b.N_N[0] == pytest.approx(0.2 * a.N_N[0], rel=1e-15)
     assert c.member(0).to_json_dict() == a.member(0).to_json_dict()
@@ -385,7 +366,7 @@ def test_beam_solver_reuses_buffers_without_aliasing_its_results():
     assert one.to_json_dict() == a.member(0).to_json_dict()
     with pytest.raises(BadInput, match="fbm must lie in"):
         solver.solve(np.full((1, y.size), 1.5))
-    with pytest.raises(BadInput, match="shape"):
-        solver.solve(np.full((1, y.size + 1), 0.5), validate=False)
+    with pytest.raises(BadInput, match="same number of nodes"):
+        solver.solve(np.full((1, y.size + 1), 0.5))
     with pytest.raises(BadInput, match="takes 1 fbm"):
         solver.solve(np.full((2, y.size), 0.5))

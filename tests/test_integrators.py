@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from taichi_bone import cells, integrators, params, reference, verify
+from taichi_bone import cells, integrators, params, reference, schemes, verify
 from taichi_bone.errors import BadInput, UnstableStep
 from taichi_bone.integrators import CellIntegrator, advance_numpy
 
@@ -171,44 +171,34 @@ def test_error_table_and_format():
     assert rows_np[0]["dfbm"] == pytest.approx(m[0]["dfbm"], rel=1e-10)
 
 
-@pytest.mark.parametrize("n", [1, 3, 300, 877, 1025])
-def test_round_robin_rve_loop_matches_the_plain_loop_bitwise(n):
-    """kernels.cells.rve_loop deals the RVEs out over the CPU threads: every RVE computed once, as in the plain loop."""
-    from taichi_bone.kernels import cells as K
-    prm = cells.pack_parameters(PAPER, PAPER.hormones.PTH_osteoporosis_pM, 0.0, 0.0)[None, :]
-    y0 = cells.steady_state(np.linspace(0.01, 0.99, n), prm[0])
-    mu = np.linspace(-0.5, 0.5, n)
-    mem = np.zeros(n, np.int32)
-    n_iter, stride = K.rve_loop(n)
-    assert n_iter >= n and n_iter % stride == 0
-    spans = np.array([200.0, 165.0])
-    res = {}
-    for plan in ((n, 1), (n_iter, stride), (2 * 512 + 2 * (-(-n // 2)), 2), (3 * max(512, -(-n // 3)), 3)):
-        out = np.full((2, n, 5), np.nan)
-        hout = np.full((2, n), np.nan)
-        flags = np.full((2, n), -1, np.int32)
-        steps = np.full((2, n, 2), -1, np.int32)
-        K.advance_adaptive(y0, mu, mem, prm, spans, np.full(n, 0.25), 1e-6, integrators.ATOL_REL, 10_000, out, hout,
-                           flags, steps, *plan)
-        fixed = y0.copy()
-        fflags = np.full(n, -1, np.int32)
-        K.advance(fixed, mu, mem, prm, 40, 0.25, 0, fflags, *plan)
-        res[plan] = (out, hout, flags, steps, fixed, fflags)
-    ref = res[(n, 1)]
-    assert np.isfinite(ref[0]).all() and (ref[3] >= 0).all() and (ref[5] == 0).all()
-    for plan, r in res.items():
-        for a, b in zip(r, ref):
-            np.testing.assert_array_equal(a, b, err_msg=f"loop plan {plan}")
+def test_scheme_registry_is_what_parameters_and_kernels_read():
+    from taichi_bone.kernels import schemes as K
+    assert integrators.SCHEMES == schemes.NAMES == params.NumericsParams.__dataclass_fields__["scheme"].metadata[
+        "choices"]
+    assert K.SCHEME_CODES == {s.name: s.code for s in schemes.SCHEMES.values()}
+    assert len({s.code for s in schemes.SCHEMES.values()}) == len(schemes.SCHEMES)
+    assert schemes.SCHEMES[params.NumericsParams().scheme].adaptive
+    assert all(f"`{name}`" in schemes.table_markdown() for name in schemes.NAMES)
+    with pytest.raises(BadInput, match="choose one of"):
+        CellIntegrator(cells.pack_parameters(PAPER), "bogus")
 
 
-def test_advance_segments_without_validation_is_the_same_launch():
-    prm = cells.pack_parameters(PAPER, PAPER.hormones.PTH_osteoporosis_pM, 0.0, 0.0)
-    y0 = cells.steady_state(np.linspace(0.05, 0.95, 40), prm)
-    mu = np.linspace(-0.3, 0.3, 40)
-    mem = np.zeros(40, np.int32)
-    a, b = CellIntegrator(prm), CellIntegrator(prm)
-    ya = a.advance_segments(y0, mu, mem, [100.0, 50.0], 0.25, hstep=np.full(40, 0.25))
-    yb = b.advance_segments(y0, mu, mem, [100.0, 50.0], 0.25, hstep=np.full(40, 0.25), validate=False)
-    assert ya.tobytes() == yb.tobytes() and a.last_hsteps.tobytes() == b.last_hsteps.tobytes()
-    with pytest.raises(BadInput, match="validate=False needs"):
-        b.advance_segments(y0, mu, mem.astype(np.int64), [1.0], 0.25, validate=False)
+@pytest.mark.parametrize("name", schemes.NAMES)
+def test_every_scheme_converges_at_its_declared_order(name):
+    """Fixed substep: self-convergence dt, dt/2, dt/4 gives the declared order p; adaptive: 100x tighter rtol takes
+    about 100^(1/p) times the steps, and the error follows the tolerance."""
+    spec = schemes.get(name)
+    prm, mu, span = _disuse_case()
+    y0 = cells.steady_state(0.9, prm)[None]
+    if spec.adaptive:
+        steps, finals = [], []
+        for rtol in (1e-5, 1e-7, 1e-9):
+            integ = CellIntegrator(prm, name, rtol=rtol)
+            finals.append(integ.advance(y0, mu, 0, span, 0.25)[0, 4])
+            steps.append(int(integ.last_steps[0, 0]))
+        observed = math.log(100.0) / math.log(steps[2] / steps[1])
+        assert abs(finals[0] - finals[2]) > abs(finals[1] - finals[2])
+    else:
+        f = [CellIntegrator(prm, name).advance(y0, mu, 0, span, dt)[0, 4] for dt in (0.3, 0.15, 0.075)]
+        observed = math.log2(abs(f[0] - f[1]) / abs(f[1] - f[2]))
+    assert observed == pytest.approx(spec.order, abs=0.35 if not spec.adaptive else 0.6), (name, observed)

@@ -3,6 +3,7 @@ bounds, exact steady states (MODEL_SPEC §11; Hairer & Wanner 1996, §IV.7)."""
 import numpy as np
 import pytest
 from taichi_bone.kernels import cells as K
+from taichi_bone.kernels import schemes as KS
 
 from taichi_bone import cells, integrators, params, reference
 from taichi_bone.errors import BadInput, UnstableStep
@@ -58,10 +59,10 @@ def test_kernel_jacobian_and_lu_solve_match_numpy():
     rng = np.random.default_rng(3)
     G = rng.normal(size=(64, 5, 5))
     G[:8] = np.eye(5)[rng.permutation(5)]               # pure permutations: every pivot is off the diagonal
-    G[8:16] = -Jn[:8] + np.eye(5) / (365.0 * K.ROS_GAMMA)   # the matrices ros4 solves with a 1-year step
+    G[8:16] = -Jn[:8] + np.eye(5) / (365.0 * KS.ROS_GAMMA)   # the matrices ros4 solves with a 1-year step
     b = rng.normal(size=(64, 5))
     x = np.zeros((64, 5))
-    K.lu5_kernel(G, b, x)
+    KS.lu5_kernel(G, b, x)
     ref = np.linalg.solve(G, b[..., None])[..., 0]
     assert np.max(np.abs(x - ref) / (np.abs(ref).max(axis=1, keepdims=True))) < 1e-10
 

@@ -1,11 +1,14 @@
-"""The Taichi runtime wrapper: re-initialisation rules and the pinning of CPU worker threads."""
+"""The Taichi runtime wrapper: re-initialisation rules, the process environment, opt-in thread pinning, and the
+runtime the kernel-owning classes initialise for the user."""
+import inspect
 import os
+import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from taichi_bone import runtime
-from taichi_bone.errors import BadInput
 
 
 def test_init_is_idempotent_and_refuses_other_settings():
@@ -16,27 +19,69 @@ def test_init_is_idempotent_and_refuses_other_settings():
         runtime.init(arch=info.requested_arch, precision="f32" if info.precision == "f64" else "f64")
 
 
-def test_pin_policy(monkeypatch):
-    monkeypatch.delenv("TAICHI_BONE_PIN_THREADS", raising=False)
+def test_pinning_is_opt_in():
     n_cpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert runtime._pin_policy(None, None) == n_cpu             # the pool owns the machine: pin
-    assert runtime._pin_policy(1, None) == (1 if n_cpu == 1 else 0)   # a limited pool is left to the OS
-    assert runtime._pin_policy(None, False) == 0
-    assert runtime._pin_policy(n_cpu + 1, True) == 0               # more workers than CPUs: never
-    monkeypatch.setenv("TAICHI_BONE_PIN_THREADS", "0")
-    assert runtime._pin_policy(None, None) == 0
-    assert runtime._pin_policy(None, True) == n_cpu                 # the argument wins over the variable
-    monkeypatch.setenv("TAICHI_BONE_PIN_THREADS", "yes")
-    with pytest.raises(BadInput, match="TAICHI_BONE_PIN_THREADS"):
-        runtime._pin_policy(None, None)
+    assert runtime._pin_policy(None, False) == 0                 # the default: the OS schedules the workers
+    assert runtime._pin_policy(None, True) == n_cpu
+    assert runtime._pin_policy(n_cpu + 1, True) == 0             # more workers than CPUs: never
+    assert inspect.signature(runtime.init).parameters["pin_threads"].default is False
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread affinity is read from /proc (Linux)")
-def test_pinned_workers_each_own_one_cpu():
-    info = runtime.current()
-    if not info.pinned_cpus:
-        pytest.skip("this session's workers are not pinned (CUDA, one CPU, or a limited pool)")
+_PINNED = """
+import os
+from taichi_bone import runtime
+info = runtime.init(pin_threads=True)
+if not info.pinned_cpus:
+    print("not pinned")
+else:
     assert len(set(info.pinned_cpus)) == len(info.pinned_cpus)
     single = [t for t in os.listdir("/proc/self/task") if len(os.sched_getaffinity(int(t))) == 1]
     assert len(single) >= len(info.pinned_cpus)
     assert {next(iter(os.sched_getaffinity(int(t)))) for t in single} >= set(info.pinned_cpus)
+    print("pinned", info.pinned_cpus)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread affinity is read from /proc (Linux)")
+def test_pinned_workers_each_own_one_cpu():
+    """``init(pin_threads=True)`` (benchmarks) gives each Taichi CPU worker its own CPU."""
+    out = subprocess.run([sys.executable, "-c", _PINNED], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    if "not pinned" in out.stdout:
+        pytest.skip("the workers were not found (one CPU, or a machine too busy to tell them apart)")
+
+
+_FRESH = """
+import os, sys
+import numpy as np
+import taichi_bone
+assert "TI_SKIP_VERSION_CHECK" not in os.environ, "importing the package must not set the environment"
+from taichi_bone import cells, params, runtime
+from taichi_bone.integrators import CellIntegrator
+assert not runtime.is_initialised()
+p = params.preset("paper")
+prm = cells.pack_parameters(p, p.hormones.PTH_osteoporosis_pM, 0.0, 0.0)
+y0 = cells.steady_state(np.array([0.3, 0.9]), prm)
+y = CellIntegrator(prm).advance(y0, 0.0, 0, 365.0, 0.25)
+info = runtime.current()
+import taichi as ti
+assert (info.arch, info.precision) == ("cpu", "f64"), info
+assert ti.lang.impl.current_cfg().default_fp == ti.f64
+assert os.environ["HDF5_USE_FILE_LOCKING"] == "FALSE"
+print(repr(float(y[1, 4])))
+"""
+
+
+def test_kernel_classes_initialise_cpu_float64_for_the_user():
+    """A fresh process that launches a kernel without runtime.init() gets the CPU float64 reference runtime (never
+    Taichi's float32 default), the same numbers as this session, and the environment only once it initialises."""
+    env = {k: v for k, v in os.environ.items() if k not in runtime.ENVIRONMENT}
+    out = subprocess.run([sys.executable, "-c", _FRESH], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    from taichi_bone import cells, params
+    from taichi_bone.integrators import CellIntegrator
+    p = params.preset("paper")
+    prm = cells.pack_parameters(p, p.hormones.PTH_osteoporosis_pM, 0.0, 0.0)
+    y = CellIntegrator(prm).advance(cells.steady_state(np.array([0.3, 0.9]), prm), 0.0, 0, 365.0, 0.25)
+    assert float(out.stdout.strip().splitlines()[-1]) == float(y[1, 4])

@@ -228,9 +228,30 @@ def test_one_launch_per_mechanics_interval_equals_one_launch_per_output(young, p
 
 
 def test_non_finite_stimulus_is_refused_before_a_launch(young, paper, monkeypatch):
-    """The simulation skips the integrator's value checks of its own state, but not of the stimulus mu."""
+    """A non-finite stimulus mu is refused with a message that names the loads and the stimulus parameters."""
     from taichi_bone import simulation as sim_mod
     sim = Simulation(young, [paper.with_values(stimulus={"kind": "micro"})], scenarios.osteoporosis(1.0))
     monkeypatch.setattr(sim_mod.stimulus, "stimulus_mu", lambda psi, psi0, K: np.full(psi.shape, np.nan))
     with pytest.raises(BadInput, match="stimulus mu is non-finite"):
         sim.run()
+
+
+def test_snapshot_evaluates_the_output_registry(young, paper):
+    """Every snapshot holds exactly the registry's fields (K, n) and series (K,), in its order, and the results
+    files declare the same names, units and long names."""
+    from taichi_bone import fields, results, stimulus
+    members = [paper.with_values(stimulus={"kind": k}) for k in ("none", "tissue")]
+    sim = Simulation(young, members, scenarios.osteoporosis(1.0))
+    snaps = sim.run(keep_fields=True).snapshots
+    snap = snaps[-1]
+    assert list(snap.fields) == list(fields.FIELDS) and list(snap.series) == list(fields.SERIES)
+    assert results.FIELDS is fields.FIELDS and results.SERIES is fields.SERIES
+    assert all(v.shape == (2, sim.n) for v in snap.fields.values())
+    assert all(np.shape(v) == (2,) for v in snap.series.values())
+    assert {f"mu_{k.name}" for k in stimulus.COUPLED} <= set(snap.fields)
+    # values are copies of the state, not views that the next interval overwrites
+    assert not np.shares_memory(snaps[0].fields["fbm"], sim.state)
+    np.testing.assert_array_equal(snap.fields["fbm"], sim.state[:, :, 4])
+    np.testing.assert_array_equal(snap.fields["mu"][0], 0.0)                 # kind 'none' feels no stimulus
+    np.testing.assert_array_equal(snap.fields["mu"][1], snap.fields["mu_tissue"][1])
+    assert snap.series["bone_area_mm2"] == pytest.approx(snap.fields["fbm"].sum(axis=1) * young.area_element_mm2)

@@ -34,3 +34,23 @@ def test_kernels_match_numpy():
     np.testing.assert_allclose(bm, stimulus.beta_RANKL_mech(mu_np, 18.0), rtol=1e-15, atol=0)
     np.testing.assert_allclose(po, stimulus.P_OBp_mech(mu_np, 3.5e-3, 0.5), rtol=1e-15, atol=0)
     assert (mu_np > 0).any() and (mu_np < 0).any() and (mu_np * 0.5 > 1).any()
+
+
+def test_stimulus_kind_registry_drives_parameters_and_packing():
+    """Every registered kind is a valid ``stimulus.kind``, its SED is a beam output and its κ a parameter; a kind
+    without a SED packs κ = λ = 0."""
+    import dataclasses
+
+    from taichi_bone import beam, cells, params
+    beam_fields = {f.name for f in dataclasses.fields(beam.BeamSolution)}
+    for kind in stimulus.KINDS.values():
+        p = params.preset("paper").with_values(stimulus={"kind": kind.name})
+        row = cells.pack_parameters(p)
+        if kind.couples:
+            assert kind.sed in beam_fields
+            assert p.stimulus.kappa_pM_per_day == getattr(p.stimulus, kind.kappa_field) > 0
+            assert row[cells.I_KAPPA] == p.stimulus.kappa_pM_per_day and row[cells.I_LAMBDA] == p.stimulus.lambda_
+        else:
+            assert p.stimulus.kappa_pM_per_day == 0.0 and row[cells.I_KAPPA] == row[cells.I_LAMBDA] == 0.0
+    with pytest.raises(BadInput, match="not one of"):
+        params.StimulusParams(kind="bogus")

@@ -1,0 +1,84 @@
+"""The registry of a simulation's output: node fields ``(K, n)`` and series ``(K,)`` of every snapshot, each with
+its units, its long name and how :class:`taichi_bone.simulation.Simulation` computes it.
+
+:meth:`Simulation.snapshot <taichi_bone.simulation.Simulation.snapshot>` evaluates every entry, and the results
+files (:data:`taichi_bone.results.FIELDS`, :data:`taichi_bone.results.SERIES`) declare one variable per entry, in
+this order. A new output is one entry here and its test.
+
+The ``of`` functions read only the simulation's public state (``state``, ``mu``, ``mu_kinds``, ``hstep``, the last
+beam solutions ``last_beam``) and return new arrays.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .stimulus import COUPLED
+
+
+@dataclass(frozen=True)
+class Output:
+    """One output of a snapshot.
+
+    Attributes:
+        name: variable name in the results (unit suffix in the name).
+        units: CF-style units string.
+        long_name: one-line description.
+        of: ``of(simulation) -> ndarray``: (K, n) for a node field, (K,) for a series; a new array.
+    """
+
+    name: str
+    units: str
+    long_name: str
+    of: Callable
+
+
+def _state(i: int) -> Callable:
+    return lambda sim: sim.state[:, :, i].copy()
+
+
+def _beam_field(name: str) -> Callable:
+    return lambda sim: np.stack([getattr(b, name) for b in sim.last_beam])
+
+
+def _beam_scalar(name: str) -> Callable:
+    return lambda sim: np.array([getattr(b, name) for b in sim.last_beam])
+
+
+#: node fields (K, n) of every snapshot, in the order of the results files
+NODE_FIELDS: tuple[Output, ...] = (
+    Output("fbm", "1", "bone matrix volume fraction", _state(4)),
+    Output("OCp_pM", "pM", "precursor osteoclast density", _state(0)),
+    Output("OCa_pM", "pM", "active osteoclast density", _state(1)),
+    Output("OBp_pM", "pM", "precursor osteoblast density", _state(2)),
+    Output("OBa_pM", "pM", "active osteoblast density", _state(3)),
+    Output("mu", "1", "mechanical stimulus mu = (Psi - Psi0) / (Psi0 + K) of the run's SED", lambda sim: sim.mu.copy()),
+    *(Output(f"mu_{kind.name}", "1", f"mechanical stimulus from the {kind.summary}",
+             lambda sim, name=kind.name: sim.mu_kinds[name].copy()) for kind in COUPLED),
+    Output("chi_per_day", "1/day", "turnover rate chi_BV(fbm)", lambda sim: sim.turnover_rate()),
+    Output("psi_micro_GPa", "GPa", "bone matrix (microscopic) strain energy density", _beam_field("psi_micro_GPa")),
+    Output("psi_tissue_GPa", "GPa", "tissue strain energy density", _beam_field("psi_tissue_GPa")),
+    Output("eps_xx", "1", "axial tissue strain eps_xx", _beam_field("eps_xx")),
+    Output("h_day", "day", "next trial step of the adaptive cell integrator (ros4), restored on resume",
+           lambda sim: sim.hstep.reshape(sim.K, sim.n).copy()),
+)
+
+#: series (K,) of every snapshot, in the order of the results files
+SERIES_FIELDS: tuple[Output, ...] = (
+    Output("bone_area_mm2", "mm2", "total bone area of the section, sum of fbm dA", lambda sim: sim.bone_area_mm2()),
+    Output("load_factor", "1", "load factor applied to the normal loads",
+           lambda sim: np.full(sim.K, sim.scenario.load_at(sim.t_day))),
+    Output("PTH_pM", "pM", "PTH concentration",
+           lambda sim: np.array([sim.scenario.pth_at(sim.t_day, p) for p in sim.members])),
+    Output("y_nc_mm", "mm", "y of the normal force centre", _beam_scalar("y_nc_mm")),
+    Output("z_nc_mm", "mm", "z of the normal force centre", _beam_scalar("z_nc_mm")),
+    Output("eps1", "1", "axial strain at the normal force centre", _beam_scalar("eps1")),
+    Output("kappa2_per_m", "1/m", "curvature kappa_2 (about y)", _beam_scalar("kappa2_per_m")),
+    Output("kappa3_per_m", "1/m", "curvature kappa_3 (about z)", _beam_scalar("kappa3_per_m")),
+)
+
+#: name -> (units, long_name) of the node fields and of the series (the results files' declarations)
+FIELDS: dict[str, tuple[str, str]] = {o.name: (o.units, o.long_name) for o in NODE_FIELDS}
+SERIES: dict[str, tuple[str, str]] = {o.name: (o.units, o.long_name) for o in SERIES_FIELDS}
