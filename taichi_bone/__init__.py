@@ -1,8 +1,20 @@
 """taichi-bone: the Lerebours, Buenzli, Scheiner & Pivonka (2016) multiscale mechanobiological
 model of bone remodelling at the human femoral mid-shaft, on Taichi kernels.
 
-Importing the package never initialises Taichi; call :func:`taichi_bone.runtime.init` once per
-process (the command line and ``tests/conftest.py`` do). The two environment variables below are
+From Python::
+
+    import taichi_bone as tb
+    result = tb.run("osteoporosis", years=10, spacing_mm=1.6)   # a run, results in memory
+    result.loss, result.dataset                                 # loss fraction, xarray.Dataset of every field
+    cal = tb.calibrate("pth")                                   # the paper's P_PTH^OP calibration
+    sim = tb.Simulation(tb.bundled_section("young"), [tb.preset("paper")], tb.osteoporosis(40.0))
+
+The API: :func:`run`, :func:`calibrate`, :func:`configure` (the layered configuration), :func:`init`
+(Taichi's backend and precision; done for you on first use, CPU float64), :func:`preset` and
+:class:`ModelParams` (parameters), :class:`Scenario` with :func:`baseline`, :func:`osteoporosis`,
+:func:`disuse`, :func:`load_scenario`, :class:`Section` with :func:`bundled_section`, :func:`load_section`,
+:func:`prepare`, :func:`generate_scan` (scans), :class:`Simulation` (the staggered loop, for ensembles and
+custom loops), :func:`open_result` (result files). Importing the package never initialises Taichi. The two environment variables below are
 set before anything imports taichi so that it neither contacts its update server nor prints its
 banner.
 """
@@ -18,3 +30,34 @@ PAPER_CITATION = (
     "bone remodelling predicts site-specific bone loss in the femur during osteoporosis and "
     "mechanical disuse. Biomech Model Mechanobiol 15:43-67. doi:10.1007/s10237-015-0705-x"
 )
+
+#: The public API: ``import taichi_bone as tb`` gives these names (loaded on first use, so that importing the
+#: package stays light).
+_API = {
+    "run": "api", "calibrate": "api", "configure": "api", "RunResult": "api",
+    "init": "runtime",
+    "preset": "params", "ModelParams": "params", "PRESETS": "params",
+    "Scenario": "scenarios", "baseline": "scenarios", "osteoporosis": "scenarios", "disuse": "scenarios",
+    "load_scenario": "scenarios",
+    "Section": "section", "bundled_section": "scan", "load_section": "scan", "prepare": "scan",
+    "generate_scan": "scan",
+    "Simulation": "simulation", "RunRecord": "simulation",
+    "open_result": "results", "Result": "results",
+    "CalibrationResult": "calibration",
+    "BadInput": "errors",
+}
+
+__all__ = ["PAPER_CITATION", "__version__", *_API]
+
+
+def __getattr__(name):
+    if name in _API:
+        import importlib
+        value = getattr(importlib.import_module(f"{__name__}.{_API[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -49,9 +49,12 @@ class CalibrationResult:
     evaluations: int
     wall_s: float
     history: list = field(default_factory=list)   # [(value, loss)] every evaluated candidate
+    params: ModelParams | None = field(default=None, repr=False, compare=False)   # with the fitted value (API)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("params")
+        return d
 
 
 def _area_loss(record, t_day: float) -> np.ndarray:

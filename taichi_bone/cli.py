@@ -84,7 +84,7 @@ def _write_json(path: Path, obj) -> Path:
 def cmd_run(args):
     import dataclasses
 
-    from .run import preset_banner, run_case
+    from .case import preset_banner, run_case
     if args.scenario and args.scenario.endswith(".toml"):   # a scenario file is a case file's [scenario] table
         args.config, args.scenario = args.config or args.scenario, None
     cfg = _resolve(args, _flag_sets(args))
@@ -167,7 +167,7 @@ def cmd_study(args):
     from . import studies
     cfg, section = _setup(args)
     out = Path(args.out)
-    from .run import progress_bar
+    from .case import progress_bar
     years = args.years or 40.0
     bar, update = progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
     if args.which == "dt-mech":

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from . import calibration, cells, micromechanics, plots, studies
+from .case import run_case
 from .params import PRESET_NOTES, ModelParams
-from .run import run_case
 from .scenarios import disuse, osteoporosis
 from .section import Section
 

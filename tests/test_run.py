@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
+from taichi_bone import case as run_mod
 from taichi_bone import cli, scenarios
-from taichi_bone import run as run_mod
 from taichi_bone.params import preset
 
 

@@ -1,0 +1,233 @@
+"""The Python API: a run or a calibration in a few lines, with results as objects.
+
+Each function takes what ``taichi-bone run`` takes, in Python form: a scenario, the scan, the layered
+configuration (a case file, then ``set`` overrides as ``{"section.key": value}``) or ready-made
+:class:`~taichi_bone.params.ModelParams`, and returns an object that holds the results::
+
+    import taichi_bone as tb
+    result = tb.run("osteoporosis", years=10, spacing_mm=1.6)
+    result.loss                           # fraction of the bone area lost at the end
+    result.dataset                        # xarray.Dataset: every field and series per snapshot
+
+Taichi is initialised for the caller on first use (CPU, float64) unless :func:`taichi_bone.init` was
+called first with other settings; it is never left at Taichi's own float32 default.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import BadInput
+from .params import ModelParams
+
+__all__ = ["RunResult", "configure", "resolve_scenario", "resolve_section", "run", "calibrate"]
+
+#: what ``calibrate`` fits, and where the fitted value goes in the parameters
+CALIBRATIONS = {"pth": ("hormones", "PTH_osteoporosis_pM"),
+                "kappa-micro": ("stimulus", "kappa_micro_pM_per_day"),
+                "kappa-tissue": ("stimulus", "kappa_tissue_pM_per_day")}
+
+
+def _set_strings(values: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
+    """``{"stimulus.kind": "tissue"}`` or ``["stimulus.kind=tissue"]`` as ``--set`` strings."""
+    if values is None:
+        return []
+    if isinstance(values, Mapping):
+        return [f"{k}={json.dumps(v) if isinstance(v, (str, bool)) else v}" for k, v in values.items()]
+    if isinstance(values, str):
+        return [values]
+    return [str(v) for v in values]
+
+
+def configure(config=None, set: Mapping[str, Any] | Sequence[str] | None = None, **run_options):  # noqa: A002
+    """The resolved configuration: package defaults < ``config`` file < ``set`` < ``run_options``.
+
+    Args:
+        config: a TOML case file (path), or ``None``.
+        set: overrides ``{"section.key": value}`` (or ``"section.key=value"`` strings), as ``--set``.
+        run_options: ``[run]`` keys given directly, e.g. ``scan="elderly"``, ``spacing_mm=1.6``,
+            ``duration_years=10``; ``None`` values are ignored.
+
+    Returns:
+        A :class:`~taichi_bone.config.ResolvedConfig`.
+    """
+    from . import config as config_mod
+    sets = _set_strings(set) + _set_strings({f"run.{k}": v for k, v in run_options.items() if v is not None})
+    return config_mod.resolve(file=config, sets=sets)
+
+
+def resolve_scenario(cfg, scenario=None):
+    """The scenario of a run: ``scenario`` (a name, a TOML file or a :class:`~taichi_bone.scenarios.Scenario`),
+    else the case's ``[scenario]`` table, else ``run.scenario``; baseline and osteoporosis last
+    ``run.duration_years``."""
+    from . import scenarios
+    if isinstance(scenario, scenarios.Scenario):
+        return scenario
+    if scenario is None and cfg.scenario:
+        return scenarios.Scenario.from_dict(cfg.scenario)
+    scen = scenarios.load_scenario(scenario if scenario is not None else cfg.run.scenario)
+    if scen.name in ("baseline", "osteoporosis"):
+        scen = scen.with_duration(cfg.run.duration_years * 365.0)
+    return scen
+
+
+def resolve_section(cfg, scan=None):
+    """The section to simulate: ``scan`` (a :class:`~taichi_bone.section.Section`, a bundled name, an image or
+    an fbm grid), else ``run.scan``, on the grid ``run.spacing_mm``."""
+    from . import scan as scan_mod
+    from .section import Section
+    if isinstance(scan, Section):
+        return scan
+    name = str(scan) if scan is not None else cfg.run.scan
+    if name in ("young", "elderly"):
+        return scan_mod.bundled_section(name, spacing_mm=cfg.run.spacing_mm)
+    return scan_mod.load_section(name, spacing_mm=cfg.run.spacing_mm)
+
+
+def _fbm_cap(cfg) -> float | None:
+    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
+
+
+def _members(cfg, params) -> list[ModelParams]:
+    if params is None:
+        return [cfg.params]
+    members = [params] if isinstance(params, ModelParams) else list(params)
+    if not members or not all(isinstance(p, ModelParams) for p in members):
+        raise BadInput("params must be a ModelParams or a list of them, e.g. tb.preset('paper'); "
+                       "use set={'section.key': value} to change single values")
+    return members
+
+
+@dataclass
+class RunResult:
+    """What :func:`run` returns: the summary and every snapshot as an xarray Dataset.
+
+    Attributes:
+        summary: the run's ``summary.json`` content (loss figures, preset and caveat, timings).
+        dataset: the ``result.nc`` content as an :class:`xarray.Dataset` (dimensions ``member``, ``time``,
+            ``y``, ``z``; see the README's Results section), loaded into memory.
+        out: the folder with the result files, or ``None`` for a run kept in memory only.
+    """
+
+    summary: dict
+    dataset: Any
+    out: Path | None = None
+
+    @property
+    def loss(self) -> float | np.ndarray:
+        """Fraction of the total bone area lost at the end (positive = loss); an array for an ensemble."""
+        rel = -np.asarray(self.summary["relative_area_change_final"], dtype=np.float64)
+        return float(rel[0]) if rel.size == 1 else rel
+
+    @property
+    def bone_area_mm2(self):
+        """Total bone area per member and snapshot, an :class:`xarray.DataArray` ``(member, time)`` in mm²."""
+        return self.dataset["bone_area_mm2"]
+
+    @property
+    def times_years(self) -> np.ndarray:
+        """Snapshot times (years)."""
+        return np.asarray(self.dataset["time_day"]) / 365.0
+
+    def __repr__(self) -> str:
+        loss = np.atleast_1d(self.loss)
+        where = f", out={str(self.out)!r}" if self.out is not None else ""
+        return (f"RunResult(scenario={self.summary['scenario']!r}, presets={self.summary['presets']}, "
+                f"members={loss.size}, loss={', '.join(f'{100 * v:.3f} %' for v in loss)}{where})")
+
+
+def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: float | None = None,  # noqa: A002
+        spacing_mm: float | None = None, out=None, pictures: bool = False, progress: bool = False,
+        fbm_cap: float | None = None, labels: Sequence[str] | None = None, **run_options) -> RunResult:
+    """Run a scenario and return its results, as ``taichi-bone run`` does.
+
+    Args:
+        scenario: ``"baseline"``, ``"osteoporosis"``, ``"disuse"``, a scenario TOML file or a
+            :class:`~taichi_bone.scenarios.Scenario`; default the configuration's ``run.scenario``.
+        config: a TOML case file layered over the package defaults.
+        set: overrides ``{"section.key": value}``, e.g. ``{"stimulus.kind": "tissue"}``.
+        params: a :class:`~taichi_bone.params.ModelParams`, or a list of them for an ensemble run in the
+            same kernel launches (instead of the configuration's parameters).
+        scan: a bundled scan name, an image or fbm grid file, or a :class:`~taichi_bone.section.Section`.
+        years: duration of baseline and osteoporosis (year).
+        spacing_mm: model grid spacing (mm).
+        out: folder for the result files (``result.nc``, ``series.csv``, ``summary.json``, ``config.toml``);
+            ``None`` keeps the results in memory only.
+        pictures: also draw the field pictures and GIF into ``out/fields``.
+        progress: show a progress bar.
+        fbm_cap: cap on the initial fbm (sensitivity run), as ``--fbm-cap``.
+        labels: one label per ensemble member.
+        run_options: other ``[run]`` keys (e.g. ``preset="consistent"``).
+
+    Returns:
+        A :class:`RunResult`.
+    """
+    import xarray as xr
+
+    from . import runtime
+    from .case import run_case
+    cfg = configure(config, set, duration_years=years, spacing_mm=spacing_mm, fbm_cap=fbm_cap, **run_options)
+    info = runtime.ensure(cfg.run.arch, cfg.run.precision)
+    scen = resolve_scenario(cfg, scenario)
+    section = resolve_section(cfg, scan)
+    members = _members(cfg, params)
+    if pictures and out is None:
+        raise BadInput("pictures=True needs an output folder: pass out='results/NAME'")
+    saved = dataclasses.replace(cfg, params=members[0], scenario=scen.to_dict()).to_toml()
+
+    def _run(folder: Path) -> RunResult:
+        summary = run_case(section, members if len(members) > 1 else members[0], scen, folder, labels=labels,
+                           fbm_cap=_fbm_cap(cfg), progress=progress, dumps=pictures, config_toml=saved,
+                           runtime_info=info.to_dict())
+        with xr.open_dataset(folder / "result.nc") as ds:
+            # the model-frame coordinates as the dimensions' indexes, so that plots and .sel work in mm and days
+            ds = ds.load().assign_coords(time=ds["time_day"], y=ds["y_mm"], z=ds["z_mm"])
+        return RunResult(summary=summary, dataset=ds, out=None if out is None else folder)
+
+    if out is not None:
+        return _run(Path(out))
+    with tempfile.TemporaryDirectory(prefix="taichi-bone-") as tmp:
+        return _run(Path(tmp))
+
+
+def calibrate(what: str = "pth", *, config=None, set=None, params: ModelParams | None = None, scan=None,  # noqa: A002
+              spacing_mm: float | None = None, target: float | None = None, window_days: float | None = None,
+              method: str = "auto", fbm_cap: float | None = None):
+    """Calibrate a deregulation as the paper does (§2.7) and return the fit with the fitted parameters.
+
+    Args:
+        what: ``"pth"`` (P_PTH^OP: 1 % loss in the first year without feedback), ``"kappa-micro"`` or
+            ``"kappa-tissue"`` (κ: 1.8 % loss in 6 months of disuse).
+        config, set, scan, spacing_mm, fbm_cap: as for :func:`run`.
+        params: the parameters to start from (default: the configuration's).
+        target: the target loss as a fraction (default the paper's: 0.01 or 0.018).
+        window_days: the calibration window (default 365 or 182.5 days).
+        method: ``"auto"``, ``"batched"`` or ``"sequential"`` (see ``taichi-bone calibrate --help``).
+
+    Returns:
+        A :class:`~taichi_bone.calibration.CalibrationResult` whose ``params`` holds the parameters with the
+        fitted value.
+    """
+    from . import calibration, runtime
+    if what not in CALIBRATIONS:
+        raise BadInput(f"unknown calibration {what!r}; choose one of {sorted(CALIBRATIONS)}")
+    cfg = configure(config, set, spacing_mm=spacing_mm, fbm_cap=fbm_cap)
+    runtime.ensure(cfg.run.arch, cfg.run.precision)
+    section = resolve_section(cfg, scan)
+    base = params if params is not None else cfg.params
+    kw = {k: v for k, v in (("target_loss", target), ("window_days", window_days)) if v is not None}
+    if what == "pth":
+        r = calibration.calibrate_pth(section, base, method=method, fbm_cap=_fbm_cap(cfg), **kw)
+    else:
+        r = calibration.calibrate_kappa(section, base, kind=what.split("-", 1)[1], method=method,
+                                        fbm_cap=_fbm_cap(cfg), **kw)
+    sec, key = CALIBRATIONS[what]
+    r.params = base.with_values(**{sec: {key: r.fitted}})
+    return r
