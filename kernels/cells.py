@@ -312,11 +312,9 @@ def jacobian_kernel(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.
 
 
 # The scheme kernels moved to :mod:`taichi_bone.kernels.schemes`; these names stay importable from here until the
-# benchmark code uses the new module (``rve_loop`` is the former loop plan, now no extra kernel arguments).
+# benchmark code uses the new module.
 def __getattr__(name):
-    if name in ("advance", "advance_adaptive", "SCHEME_CODES"):
+    if name in ("advance", "advance_adaptive", "rve_loop", "SCHEME_CODES"):
         from taichi_bone.kernels import schemes
         return getattr(schemes, name)
-    if name == "rve_loop":
-        return lambda n: ()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

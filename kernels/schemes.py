@@ -52,8 +52,35 @@ ROS_FAC_MAX = 6.0
 #: absolute tolerance per component: rtol·atol_rel·max(|y at the start of the launch|, ROS_SCALE_FLOOR) with
 #: floors 1e-9 pM for the cells and 1e-3 for fbm (an RVE that starts a launch at fbm = 0 may form bone again)
 ROS_SCALE_FLOOR = (1e-9, 1e-9, 1e-9, 1e-9, 1e-3)
-#: GPU threads per block of the RVE loops on CUDA (no effect on the CPU)
+#: GPU threads per block of the RVE loops on CUDA (no effect on the CPU: see :data:`CPU_MIN_CHUNK`)
 CUDA_BLOCK_DIM = 128
+#: Taichi 1.7.4 runs a parallel range-for on the CPU as one contiguous chunk of at least this many iterations per
+#: thread, which leaves small sections unbalanced: :func:`rve_loop` deals the RVEs out round-robin instead
+#: (docs/benchmarks.md).
+CPU_MIN_CHUNK = 512
+
+
+def rve_loop(n: int) -> tuple[int, int]:
+    """``(n_iter, stride)`` of an RVE kernel's parallel loop over ``n`` RVEs (see :func:`rve_index`).
+
+    On a CPU pool of T > 1 threads: ``stride = T`` and ``n_iter = T·max(ceil(n/T), CPU_MIN_CHUNK)``, so that each
+    thread's chunk is exactly ``n_iter/T`` iterations and thread t takes the RVEs t, t+T, t+2T, ... (neighbouring
+    RVEs do similar work, so the threads get equal shares; iterations past the last RVE do nothing). Elsewhere
+    ``(n, 1)``: the plain loop. Every RVE is computed exactly as in the plain loop, so results do not depend on it.
+    """
+    from taichi_bone import runtime
+    threads = runtime.current().cpu_threads if runtime.is_initialised() and runtime.current().arch == "cpu" else 1
+    if threads <= 1 or n <= 1:
+        return int(n), 1
+    return threads * max(-(-int(n) // threads), CPU_MIN_CHUNK), threads
+
+
+@ti.func
+def rve_index(it, n_iter, stride):
+    """The RVE of iteration ``it`` of a loop planned by :func:`rve_loop` (``>= n`` for the padding iterations)."""
+    per = n_iter // stride
+    return (it % per) * stride + it // per
+
 
 
 @ti.func
@@ -127,7 +154,8 @@ def substep(y, c, dt, scheme: ti.template()):
 @ti.kernel
 def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(dtype=ti.f64, ndim=1),
             member: ti.types.ndarray(dtype=ti.i32, ndim=1), params: ti.types.ndarray(dtype=ti.f64, ndim=2),
-            nsteps: ti.i32, dt: ti.f64, scheme: ti.template(), flags: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+            nsteps: ti.i32, dt: ti.f64, scheme: ti.template(), flags: ti.types.ndarray(dtype=ti.i32, ndim=1),
+            n_iter: ti.i32, stride: ti.i32):
     """Advance every RVE through ``nsteps`` substeps of ``dt`` days, in place.
 
     Args:
@@ -138,20 +166,23 @@ def advance(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.ndarray(
         nsteps: number of substeps; dt: substep [day].
         scheme: the code of a fixed-substep scheme (:data:`SCHEME_CODES`; compile-time constant).
         flags: (n,) int32 output; 0 if every substep was fine, else ``8·substep + reason``.
+        n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
     ti.loop_config(block_dim=CUDA_BLOCK_DIM)
-    for i in range(state.shape[0]):
-        c, y = load_rve(state, mu, member, params, i)
-        flag = 0
-        for k in range(nsteps):
-            ynew, reason = substep(y, c, dt, scheme)
-            if reason != 0:
-                flag = 8 * k + reason
-                break
-            y = clip_state(ynew)
-        for j in ti.static(range(5)):
-            state[i, j] = y[j]
-        flags[i] = flag
+    for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
+        i = rve_index(it, n_iter, stride)
+        if i < state.shape[0]:
+            c, y = load_rve(state, mu, member, params, i)
+            flag = 0
+            for k in range(nsteps):
+                ynew, reason = substep(y, c, dt, scheme)
+                if reason != 0:
+                    flag = 8 * k + reason
+                    break
+                y = clip_state(ynew)
+            for j in ti.static(range(5)):
+                state[i, j] = y[j]
+            flags[i] = flag
 
 
 @ti.func
@@ -306,7 +337,7 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
                      hstep: ti.types.ndarray(dtype=ti.f64, ndim=1), rtol: ti.f64, atol_rel: ti.f64,
                      max_steps: ti.i32, out: ti.types.ndarray(dtype=ti.f64, ndim=3),
                      hout: ti.types.ndarray(dtype=ti.f64, ndim=2), flags: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                     steps: ti.types.ndarray(dtype=ti.i32, ndim=3)):
+                     steps: ti.types.ndarray(dtype=ti.i32, ndim=3), n_iter: ti.i32, stride: ti.i32):
     """Advance every RVE through consecutive segments of ``spans[s]`` days with the adaptive ROS4 scheme,
     writing the state at the end of every segment (one launch for all the output times of a mechanics interval).
 
@@ -331,25 +362,28 @@ def advance_adaptive(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types
             step fell below 1e-12·span; FLAG_NONFINITE: the last trial state was non-finite); an RVE that failed
             stops there (its later segments keep the state it reached, with no steps).
         steps: (S, n, 2) int32 written: accepted and rejected steps of each RVE in every segment.
+        n_iter, stride: the loop plan :func:`rve_loop` ``(n)``.
     """
     ti.loop_config(block_dim=CUDA_BLOCK_DIM)
-    for i in range(state.shape[0]):
-        c, y = load_rve(state, mu, member, params, i)
-        h = hstep[i]
-        failed = False
-        for s in range(spans.shape[0]):
-            nacc = 0
-            nrej = 0
-            flag = 0
-            if not failed and spans[s] > 0.0:
-                y, h, nacc, nrej, flag = ros4_segment(y, c, spans[s], h, rtol, atol_rel, max_steps)
-                failed = flag != 0
-            for j in ti.static(range(5)):
-                out[s, i, j] = y[j]
-            hout[s, i] = h
-            flags[s, i] = flag
-            steps[s, i, 0] = nacc
-            steps[s, i, 1] = nrej
+    for it in range(n_iter):                    # RVEs dealt out round-robin over the CPU threads (rve_loop)
+        i = rve_index(it, n_iter, stride)
+        if i < state.shape[0]:
+            c, y = load_rve(state, mu, member, params, i)
+            h = hstep[i]
+            failed = False
+            for s in range(spans.shape[0]):
+                nacc = 0
+                nrej = 0
+                flag = 0
+                if not failed and spans[s] > 0.0:
+                    y, h, nacc, nrej, flag = ros4_segment(y, c, spans[s], h, rtol, atol_rel, max_steps)
+                    failed = flag != 0
+                for j in ti.static(range(5)):
+                    out[s, i, j] = y[j]
+                hout[s, i] = h
+                flags[s, i] = flag
+                steps[s, i, 0] = nacc
+                steps[s, i, 1] = nrej
 
 
 @ti.kernel

@@ -237,7 +237,7 @@ class CellIntegrator:
             steps = np.empty((S, n, 2), dtype=np.int32)
             if n > 0:
                 K.advance_adaptive(y, m, mem, self.params, spans, hstep, self.rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
-                                   out, hout, flags, steps)
+                                   out, hout, flags, steps, *K.rve_loop(n))
                 hstep[:] = hout[-1]
             else:
                 out[:] = y
@@ -251,7 +251,7 @@ class CellIntegrator:
                     np.copyto(out[s], prev)
                 steps[s, :, 0] = nsteps
                 if nsteps > 0 and n > 0:
-                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s])
+                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s], *K.rve_loop(n))
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps

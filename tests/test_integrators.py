@@ -171,6 +171,36 @@ def test_error_table_and_format():
     assert rows_np[0]["dfbm"] == pytest.approx(m[0]["dfbm"], rel=1e-10)
 
 
+@pytest.mark.parametrize("n", [1, 3, 300, 877, 1025])
+def test_round_robin_rve_loop_matches_the_plain_loop_bitwise(n):
+    """kernels.schemes.rve_loop deals the RVEs out over the CPU threads: every RVE computed once, as in the plain loop."""
+    from taichi_bone.kernels import schemes as K
+    prm = cells.pack_parameters(PAPER, PAPER.hormones.PTH_osteoporosis_pM, 0.0, 0.0)[None, :]
+    y0 = cells.steady_state(np.linspace(0.01, 0.99, n), prm[0])
+    mu = np.linspace(-0.5, 0.5, n)
+    mem = np.zeros(n, np.int32)
+    n_iter, stride = K.rve_loop(n)
+    assert n_iter >= n and n_iter % stride == 0
+    spans = np.array([200.0, 165.0])
+    res = {}
+    for plan in ((n, 1), (n_iter, stride), (2 * 512 + 2 * (-(-n // 2)), 2), (3 * max(512, -(-n // 3)), 3)):
+        out = np.full((2, n, 5), np.nan)
+        hout = np.full((2, n), np.nan)
+        flags = np.full((2, n), -1, np.int32)
+        steps = np.full((2, n, 2), -1, np.int32)
+        K.advance_adaptive(y0, mu, mem, prm, spans, np.full(n, 0.25), 1e-6, integrators.ATOL_REL, 10_000, out, hout,
+                           flags, steps, *plan)
+        fixed = y0.copy()
+        fflags = np.full(n, -1, np.int32)
+        K.advance(fixed, mu, mem, prm, 40, 0.25, 0, fflags, *plan)
+        res[plan] = (out, hout, flags, steps, fixed, fflags)
+    ref = res[(n, 1)]
+    assert np.isfinite(ref[0]).all() and (ref[3] >= 0).all() and (ref[5] == 0).all()
+    for plan, r in res.items():
+        for a, b in zip(r, ref):
+            np.testing.assert_array_equal(a, b, err_msg=f"loop plan {plan}")
+
+
 def test_scheme_registry_is_what_parameters_and_kernels_read():
     from taichi_bone.kernels import schemes as K
     assert integrators.SCHEMES == schemes.NAMES == params.NumericsParams.__dataclass_fields__["scheme"].metadata[
