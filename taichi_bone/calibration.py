@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from . import stimulus
 from .errors import BadInput
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import HALF_YEAR, YEAR, Scenario
@@ -164,8 +165,10 @@ def calibrate_kappa(section: Section, params: ModelParams, kind: str = "micro", 
                     fbm_cap: float | None = None) -> CalibrationResult:
     """Fit κ of the ``kind`` stimulus so that ``window_days`` at ``load_factor`` loads lose ``target_loss``
     of the total bone area (MODEL_SPEC §10.1: 1.8 % in 6 months at 0.2 loads)."""
-    if kind not in ("micro", "tissue"):
-        raise BadInput(f"kappa is calibrated for the 'micro' or 'tissue' stimulus, not {kind!r}")
+    coupled = [k.name for k in stimulus.COUPLED]
+    if kind not in coupled:
+        raise BadInput(f"kappa is calibrated for a stimulus with mechanical feedback ({', '.join(coupled)}), "
+                       f"not {kind!r}")
     _check_target(target_loss, window_days)
     key = f"kappa_{kind}_pM_per_day"
     base = params.with_values(stimulus={"kind": kind})

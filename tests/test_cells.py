@@ -156,3 +156,10 @@ def test_kernel_rhs_equals_numpy_twin(variant):
     np.testing.assert_allclose(Q[:, 1], Qob, rtol=1e-12, atol=0)
     np.testing.assert_allclose(Q[:, 2], cells.chi_packed(y[:, 4], prm[member]), rtol=1e-12, atol=0)
     assert np.all(Pn >= 0) and np.all(Dn >= 0) and np.count_nonzero(Pn) > 0.9 * Pn.size
+
+
+def test_packed_row_index_names_follow_the_layout():
+    """The I_* index of every packed field is its position in PACK_FIELDS (the one layout the kernels unpack)."""
+    spelled = {"dome_a": "DOME_AEXP", "dome_b": "DOME_BEXP", "s_f": "SF"}
+    for name, i in cells.PACK_INDEX.items():
+        assert getattr(cells, "I_" + spelled.get(name, name.upper())) == i, name

@@ -85,3 +85,27 @@ def test_kernel_classes_initialise_cpu_float64_for_the_user():
     prm = cells.pack_parameters(p, p.hormones.PTH_osteoporosis_pM, 0.0, 0.0)
     y = CellIntegrator(prm).advance(cells.steady_state(np.array([0.3, 0.9]), prm), 0.0, 0, 365.0, 0.25)
     assert float(out.stdout.strip().splitlines()[-1]) == float(y[1, 4])
+
+
+def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
+    """Simulation, BeamSolver (and so solve_beam), CellIntegrator and mu_taichi initialise Taichi for the user."""
+    from taichi_bone.kernels import stimulus as kst
+
+    from taichi_bone import beam, cells, params, scenarios, section
+    from taichi_bone.integrators import CellIntegrator
+    from taichi_bone.simulation import Simulation
+    calls = []
+    real = runtime.ensure
+    monkeypatch.setattr(runtime, "ensure", lambda *a, **k: calls.append(1) or real(*a, **k))
+    p = params.preset("paper")
+    fbm = np.full((6, 6), 0.5)
+    sec = section.Section(fbm, spacing_mm=0.8)
+    y, z = np.meshgrid(np.arange(6.0), np.arange(6.0))
+    for make in (lambda: Simulation(sec, [p], scenarios.osteoporosis(0.1)),
+                 lambda: beam.BeamSolver(y.ravel(), z.ravel(), 0.64, p.micro, p.loads),
+                 lambda: beam.solve_beam(fbm.ravel(), y.ravel(), z.ravel(), 0.64, p.micro, p.loads),
+                 lambda: CellIntegrator(cells.pack_parameters(p)),
+                 lambda: kst.mu_taichi(np.ones(3), np.ones(3))):
+        n = len(calls)
+        make()
+        assert len(calls) > n
