@@ -48,6 +48,9 @@ __all__ = ["PAPER_CITATION", "__version__", *_API]
 def __getattr__(name):
     if name in _API:
         import importlib
+
+        from . import runtime
+        runtime.set_environment()   # the API is an entry point: no update check, no banner from taichi
         value = getattr(importlib.import_module(f"{__name__}.{_API[name]}"), name)
         globals()[name] = value
         return value
