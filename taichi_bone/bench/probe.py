@@ -23,7 +23,7 @@ import sys  # noqa: E402
 import threading  # noqa: E402
 
 #: what ``taichi-bone run`` imports (the CLI imports lazily, inside the command) and what a study worker imports
-COMMAND_MODULES = ("taichi", "taichi_bone.cli", "taichi_bone.config", "taichi_bone.scan", "taichi_bone.run",
+COMMAND_MODULES = ("taichi", "taichi_bone.cli", "taichi_bone.config", "taichi_bone.scan", "taichi_bone.case",
                    "taichi_bone.simulation", "taichi_bone.results", "taichi_bone.fielddump")
 WORKER_MODULES = ("taichi", "taichi_bone", "taichi_bone.params", "taichi_bone.scan", "taichi_bone.simulation")
 
@@ -76,12 +76,12 @@ def _install(clock: PhaseClock, worker: bool) -> None:
     clock.wrap(kernel_impl.Kernel, "materialize", "frontend", per_kernel=True)
     if worker:
         return
-    from taichi_bone import fielddump, results, run
+    from taichi_bone import case, fielddump, results
     for name in ("__init__", "set_static", "append", "close"):
         clock.wrap(results.ResultWriter, name, "results")
     for name in ("__init__", "__call__", "finish"):
         clock.wrap(fielddump.SnapshotDumper, name, "pictures")
-    clock.wrap(run, "run_case", "run")
+    clock.wrap(case, "run_case", "run")
 
 
 def _worker(clock: PhaseClock, spacing_mm: float, arch: str = "cpu", precision: str = "f64") -> int:
@@ -143,6 +143,8 @@ def main(argv: list[str]) -> int:
     clock = PhaseClock()
     worker = bool(args) and args[0] == "--worker"
     t0 = time.perf_counter()
+    from taichi_bone import runtime
+    runtime.set_environment()       # what the entry points do before taichi is imported
     for module in WORKER_MODULES if worker else COMMAND_MODULES:
         importlib.import_module(module)
     clock.phases["import"] = time.perf_counter() - t0
