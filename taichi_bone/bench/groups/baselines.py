@@ -174,11 +174,11 @@ def baselines(ctx: Context) -> tuple[list, dict]:
                         "error": err_k, "n_substeps": ns_k, "validity": validity})
         t_default = kernels[0]["kernel_s"]
         rows.append(ctx.row(f"Taichi kernel {name} (all {n} RVEs, {span:g} d)",
-                         run_s=t_k, metric="cost per RVE-year", value=t_k / rve_years * 1e6, unit="us",
-                         note=f"rel. error {err_k:.2e} vs Radau rtol {_REF_RTOL:g}; {steps_note}; "
-                              f"{t_k / t_default:.2f}x the default's time; {validity}",
-                         error=err_k, scheme=scheme, rtol=rtol_k, validity=validity, n_rve=n, spacing_mm=0.8,
-                         dt_day=dt_k, n_substeps=round(ns_k), compile_s=0.0))
+                            run_s=t_k, metric="cost per RVE-year", value=t_k / rve_years * 1e6, unit="us",
+                            note=f"rel. error {err_k:.2e} vs Radau rtol {_REF_RTOL:g}; {steps_note}; "
+                                 f"{t_k / t_default:.2f}x the default's time; {validity}",
+                            error=err_k, scheme=scheme, rtol=rtol_k, validity=validity, n_rve=n, spacing_mm=0.8,
+                            dt_day=dt_k, n_substeps=round(ns_k), compile_s=0.0))
     t_kernel, err_kernel = kernels[0]["kernel_s"], kernels[0]["error"]
     base = {"n_rve": n, "spacing_mm": 0.8, "dt_day": 0.25, "n_substeps": None, "compile_s": 0.0}
     # NumPy twins of the same schemes: ros4 (the default) on the whole work; mprk22 on the whole work in the
@@ -193,11 +193,11 @@ def baselines(ctx: Context) -> tuple[list, dict]:
         k_same = next(k for k in kernels if k["scheme"] == scheme)
         numpy_rows[scheme] = {"s": t_np, "error": err_np, "ratio_vs_kernel": t_np / k_same["kernel_s"]}
         rows.append(ctx.row(f"NumPy advance_numpy {k_same['name']} (vectorised over RVEs)",
-                         run_s=t_np, metric="cost per RVE-year", value=t_np / rve_years * 1e6, unit="us",
-                         note=(f"same scheme, rel. error {err_np:.2e}; " if err_np is not None else
-                               f"ran {span_np:g} d, scaled x{span / span_np:g}; ")
-                              + f"{t_np / k_same['kernel_s']:.1f}x the kernel ({k_same['name']})",
-                         error=err_np, ratio_vs_kernel=t_np / k_same["kernel_s"], scheme=scheme, **base))
+                            run_s=t_np, metric="cost per RVE-year", value=t_np / rve_years * 1e6, unit="us",
+                            note=(f"same scheme, rel. error {err_np:.2e}; " if err_np is not None else
+                                  f"ran {span_np:g} d, scaled x{span / span_np:g}; ")
+                                 + f"{t_np / k_same['kernel_s']:.1f}x the kernel ({k_same['name']})",
+                            error=err_np, ratio_vs_kernel=t_np / k_same["kernel_s"], scheme=scheme, **base))
     t_numpy = numpy_rows["ros4"]["s"]
     sp = []
     for method, rtol, af in (SCIPY_SETTINGS_QUICK if quick else SCIPY_SETTINGS):
@@ -212,25 +212,27 @@ def baselines(ctx: Context) -> tuple[list, dict]:
         sp.append({"method": method, "rtol": rtol, "atol_factor": af, "error": err, "s_per_rve": per_rve,
                    "t_scaled_s": t_scaled, "ratio_vs_kernel": t_scaled / t_kernel, "nfev_per_rve": nfev / subset.size})
         rows.append(ctx.row(_scipy_case(method, rtol, af),
-                         run_s=t_scaled, metric="cost per RVE-year", value=t_scaled / rve_years * 1e6, unit="us",
-                         note=f"ran {subset.size} RVEs (median of {min(repeats, 3)}), scaled x{n / subset.size:.1f}; "
-                              f"rel. error {err:.2e}; {nfev / subset.size:.0f} RHS evaluations per RVE; "
-                              f"{t_scaled / t_kernel:.0f}x the default kernel",
-                         error=err, ratio_vs_kernel=t_scaled / t_kernel, nfev_per_rve=nfev / subset.size,
-                         atol_factor=af, **{**base, "dt_day": None, "n_substeps": None}))
+                            run_s=t_scaled, metric="cost per RVE-year", value=t_scaled / rve_years * 1e6, unit="us",
+                            note=f"ran {subset.size} RVEs (median of {min(repeats, 3)}), "
+                                 f"scaled x{n / subset.size:.1f}; "
+                                 f"rel. error {err:.2e}; {nfev / subset.size:.0f} RHS evaluations per RVE; "
+                                 f"{t_scaled / t_kernel:.0f}x the default kernel",
+                            error=err, ratio_vs_kernel=t_scaled / t_kernel, nfev_per_rve=nfev / subset.size,
+                            atol_factor=af, **{**base, "dt_day": None, "n_substeps": None}))
     # equal accuracy: for each kernel configuration, the cheapest SciPy setting at least as accurate
     eq = [_equal_accuracy(k, sp) for k in kernels]
     for e, k in zip(eq, kernels):
         sc = _scipy_case(e["method"], e["rtol"], e["atol_factor"]).replace("SciPy solve_ivp ", "").replace(
             ", per-RVE loop", "")
         rows.append(ctx.row(f"equal accuracy: kernel {k['name']} vs cheapest SciPy with "
-                         f"error <= kernel's", run_s=e["kernel_s"], metric="SciPy time / kernel time",
-                         value=e["ratio"], unit="x",
-                         note=(f"{sc}: error {e['error']:.2e} {'<=' if e['matched'] else '>'} kernel "
-                               f"{e['kernel_error']:.2e}; {e['scipy_s']:.3g} s vs {e['kernel_s']:.3g} s"
-                               + ("" if e["matched"] else " (no SciPy setting as accurate: ratio is a lower bound)")
-                               + f"; {e['validity']}"),
-                         matched=e["matched"], **{**base, "dt_day": e["dt_day"], "n_substeps": round(k["n_substeps"])}))
+                            f"error <= kernel's", run_s=e["kernel_s"], metric="SciPy time / kernel time",
+                            value=e["ratio"], unit="x",
+                            note=(f"{sc}: error {e['error']:.2e} {'<=' if e['matched'] else '>'} kernel "
+                                  f"{e['kernel_error']:.2e}; {e['scipy_s']:.3g} s vs {e['kernel_s']:.3g} s"
+                                  + ("" if e["matched"] else " (no SciPy setting as accurate: ratio is a lower bound)")
+                                  + f"; {e['validity']}"),
+                            matched=e["matched"],
+                            **{**base, "dt_day": e["dt_day"], "n_substeps": round(k["n_substeps"])}))
     ea0 = eq[0]
     out.update({"span_days": span, "n_rve": n, "subset": int(subset.size), "kernel_s": t_kernel,
                 "kernel_error": err_kernel, "numpy_s": t_numpy, "numpy_ratio": t_numpy / t_kernel,

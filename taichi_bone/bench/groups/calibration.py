@@ -35,12 +35,12 @@ def calibration(ctx: Context) -> tuple[list, dict]:
         out[method] = {"fitted_pM": r.fitted, "achieved": r.achieved, "wall_s": r.wall_s,
                        "evaluations": r.evaluations, "rounds": r.rounds}
         rows.append(ctx.row(f"P_PTH^OP {method} ({r.evaluations} runs, {r.rounds} rounds)",
-                        n_rve=n, spacing_mm=spacing, dt_day=p.numerics.dt_day,
-                         n_substeps=math.ceil(r.window_days / p.numerics.dt_day), compile_s=0.0,
-                         run_s=r.wall_s, metric="calibration wall", value=r.wall_s, unit="s",
-                         note=f"fitted {r.fitted:.6f} pM, loss {100 * r.achieved:.5f} % (target "
-                              f"{100 * r.target:g} %), xtol {xtol:g} pM",
-                         fitted_pM=r.fitted, achieved=r.achieved, target=r.target, xtol_pM=xtol,
-                         evaluations=r.evaluations, rounds=r.rounds))
+                            n_rve=n, spacing_mm=spacing, dt_day=p.numerics.dt_day,
+                             n_substeps=math.ceil(r.window_days / p.numerics.dt_day), compile_s=0.0,
+                             run_s=r.wall_s, metric="calibration wall", value=r.wall_s, unit="s",
+                             note=f"fitted {r.fitted:.6f} pM, loss {100 * r.achieved:.5f} % (target "
+                                  f"{100 * r.target:g} %), xtol {xtol:g} pM",
+                             fitted_pM=r.fitted, achieved=r.achieved, target=r.target, xtol_pM=xtol,
+                             evaluations=r.evaluations, rounds=r.rounds))
     out["fitted_difference_pM"] = abs(out["batched"]["fitted_pM"] - out["sequential"]["fitted_pM"])
     return rows, out

@@ -69,16 +69,17 @@ def grid(ctx: Context) -> tuple[list, dict]:
         costs[s], mins[s], means[s] = wall / rve_years, walls[0] / rve_years, float(np.mean(walls)) / rve_years
         steps[s] = r["rve_steps"] / rve_years
         rows.append(ctx.row(f"osteoporosis {years:g} y at {s:g} mm",
-                         n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
-                         compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=costs[s] * 1e6, unit="us",
-                         note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
-                              f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} runs in "
-                              f"{rounds} interleaved rounds (min {mins[s] * 1e6:.2f} us, mean {means[s] * 1e6:.2f} us); "
-                              f"loss {100 * r['loss']:.4f} %",
-                         years=years, loss=r["loss"], active_fraction=r["active_fraction"],
-                         steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps[s]],
-                         min_us_per_rve_year=mins[s] * 1e6, mean_us_per_rve_year=means[s] * 1e6,
-                         ns_per_rve_step=wall / max(r["rve_steps"], 1) * 1e9))
+                            n_rve=r["n_rve"], spacing_mm=s, dt_day=r["dt_day"], n_substeps=r["n_substeps"],
+                            compile_s=0.0, run_s=wall, metric="cost per RVE-year", value=costs[s] * 1e6, unit="us",
+                            note=f"{r['scheme']} rtol {r['rtol']:g}: {steps[s]:.2f} integration steps per RVE-year; "
+                                 f"setup {r['setup_s']:.2f} s included; warm, median of {len(walls)} runs in "
+                                 f"{rounds} interleaved rounds (min {mins[s] * 1e6:.2f} us, "
+                                 f"mean {means[s] * 1e6:.2f} us); "
+                                 f"loss {100 * r['loss']:.4f} %",
+                            years=years, loss=r["loss"], active_fraction=r["active_fraction"],
+                            steps_per_rve_year=steps[s], walls_s=[x["wall_s"] for x in reps[s]],
+                            min_us_per_rve_year=mins[s] * 1e6, mean_us_per_rve_year=means[s] * 1e6,
+                            ns_per_rve_step=wall / max(r["rve_steps"], 1) * 1e9))
     # what the finest grid's cost per RVE-year does not explain, per mechanics interval: an estimate of the fixed
     # cost of one interval (launches, mechanics, Python), assuming the finest grid amortises its own
     finest = costs[spacings[-1]]

@@ -120,9 +120,9 @@ def peak(ctx: Context) -> tuple[list, dict]:
         ts.append(time.perf_counter() - t0)
     gflops_mm = 2 * nmat ** 3 / median(ts) / 1e9
     rows.append(ctx.row(f"NumPy float64 matmul {nmat}x{nmat} (BLAS, SIMD)", n_rve=None,
-                     spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0, run_s=median(ts),
-                     metric="GFLOP/s", value=gflops_mm, unit="GFLOP/s",
-                     note="host CPU, BLAS threads = all cores (the practical SIMD+FMA peak)"))
+                        spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0, run_s=median(ts),
+                        metric="GFLOP/s", value=gflops_mm, unit="GFLOP/s",
+                        note="host CPU, BLAS threads = all cores (the practical SIMD+FMA peak)"))
     n = 20000 if quick else 200000
     iters = 100 if quick else 1000
     reps = 1 if quick else 3
@@ -131,17 +131,17 @@ def peak(ctx: Context) -> tuple[list, dict]:
     gflops_ti = 1.0 / ns_flop
     per_op = {"add": ns_flop, "mul": ns_flop}
     rows.append(ctx.row("Taichi scalar mul+add throughput (8 chains per element)", n_rve=n,
-                     spacing_mm=None, dt_day=None, n_substeps=iters, compile_s=0.0, run_s=t_fma,
-                     metric="GFLOP/s", value=gflops_ti, unit="GFLOP/s",
-                     note=f"{ns_flop:.3f} ns per add or mul, all threads (no SIMD across elements)"))
+                        spacing_mm=None, dt_day=None, n_substeps=iters, compile_s=0.0, run_s=t_fma,
+                        metric="GFLOP/s", value=gflops_ti, unit="GFLOP/s",
+                        note=f"{ns_flop:.3f} ns per add or mul, all threads (no SIMD across elements)"))
     for op, name in ((0, "div"), (1, "exp"), (2, "log")):
         t = time_micro(lambda a, it, op=op: op_kernel(a, 2.0, it, op), n, iters // 4, reps)
         ns = t / (n * (iters // 4) * 8) * 1e9
         per_op[name] = ns
         rows.append(ctx.row(f"Taichi {name} throughput (8 chains per element)", n_rve=n,
-                         spacing_mm=None, dt_day=None, n_substeps=iters // 4, compile_s=0.0, run_s=t,
-                         metric=f"ns per {name}", value=ns, unit="ns",
-                         note=f"{ns / ns_flop:.1f} add-equivalents; includes one add/neg per op"))
+                            spacing_mm=None, dt_day=None, n_substeps=iters // 4, compile_s=0.0, run_s=t,
+                            metric=f"ns per {name}", value=ns, unit="ns",
+                            note=f"{ns / ns_flop:.1f} add-equivalents; includes one add/neg per op"))
     out.update({"matmul_gflops": gflops_mm, "taichi_scalar_gflops": gflops_ti, "ns_per_op": per_op,
                 "flops_per_substep": dict(FLOPS_PER_SUBSTEP), "flops_per_ros4_step": dict(FLOPS_PER_ROS4_STEP),
                 "kernels": {}})
@@ -156,11 +156,12 @@ def peak(ctx: Context) -> tuple[list, dict]:
             info.update({"measured_ns": measured, "gflops": achieved, "fraction_of_matmul_peak": achieved / gflops_mm,
                          "fraction_of_scalar_peak": achieved / gflops_ti, "factor_vs_throughput_bound": measured / predicted})
             rows.append(ctx.row(f"{scheme} kernel vs the throughput bound (weighted op count)",
-                             n_rve=None, spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0,
-                             run_s=measured * 1e-9, metric="measured / bound", value=measured / predicted, unit="x",
-                             note=f"{flops} ops per {unit} ({weighted:.0f} add-equivalents): bound {predicted:.1f} ns, "
-                                  f"measured {measured:.1f} ns at 1e6 RVEs; {achieved:.2f} GFLOP/s = "
-                                  f"{100 * achieved / gflops_mm:.1f} % of matmul, {100 * achieved / gflops_ti:.0f} % "
-                                  "of scalar peak"))
+                                n_rve=None, spacing_mm=None, dt_day=None, n_substeps=None, compile_s=0.0,
+                                run_s=measured * 1e-9, metric="measured / bound", value=measured / predicted, unit="x",
+                                note=f"{flops} ops per {unit} ({weighted:.0f} add-equivalents): "
+                                     f"bound {predicted:.1f} ns, "
+                                     f"measured {measured:.1f} ns at 1e6 RVEs; {achieved:.2f} GFLOP/s = "
+                                     f"{100 * achieved / gflops_mm:.1f} % of matmul, {100 * achieved / gflops_ti:.0f} % "
+                                     "of scalar peak"))
         out["kernels"][scheme] = info
     return rows, out
