@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import traceback
+import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,13 @@ class _PictureProcess:
         except OSError:      # the process is gone; finish() reports its exit code
             return
 
+    @staticmethod
+    def release_all(workers: list) -> None:
+        """End the input of every process of ``workers`` still running (each then exits without its GIFs)."""
+        for w in workers:
+            if w.proc.poll() is None:
+                w.send(("finish", None))
+
     def finish(self, fps: float) -> tuple[str, Any]:
         """Ask for the GIFs; ``("ok", {name: gif})`` once every picture is written, or ``("error", text)``."""
         self.send(("finish", fps))
@@ -188,6 +196,8 @@ def _serve() -> None:
     while True:
         kind, *args = pickle.load(source)
         try:
+            if kind == "finish" and args[0] is None:       # released unfinished: no GIFs, no answer
+                return
             if kind == "finish":
                 pickle.dump(("ok", painter.finish(*args)) if error is None else ("error", error), reply_to)
                 reply_to.flush()
@@ -234,6 +244,8 @@ class SnapshotDumper:
         if background:
             n = min(PICTURE_PROCESSES, len(self.names), os.cpu_count() or 1)
             self._workers = [_PictureProcess(self.out_dir, section, label) for _ in range(n)]
+            # a dumper dropped unfinished (the run failed) lets its processes go instead of leaving them waiting
+            weakref.finalize(self, _PictureProcess.release_all, list(self._workers))
         else:
             self._painter = _Painter(self.out_dir, section, label)
 

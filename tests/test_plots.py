@@ -125,6 +125,20 @@ def test_a_failed_background_picture_is_an_error_at_finish(tmp_path):
         d.finish()
 
 
+def test_an_unfinished_dumper_lets_its_processes_go(tmp_path):
+    """A run that fails before finish() leaves no picture process behind; the frames it sent are still drawn."""
+    import gc
+
+    sec = disk_section()
+    d = fielddump.SnapshotDumper(tmp_path, sec, names=("fbm", "mu"), label="x")
+    procs = [w.proc for w in d._workers]
+    d(fake_snapshot(sec, 0.0))
+    del d
+    gc.collect()
+    assert [p.wait(timeout=60) for p in procs] == [0, 0]
+    assert (tmp_path / "fbm" / "fbm_0000.png").exists() and not list(tmp_path.glob("*.gif"))
+
+
 def test_dump_snapshot_and_mechanics_maps(tmp_path):
     sec = disk_section()
     s = fake_snapshot(sec, 10.0, k=1)
