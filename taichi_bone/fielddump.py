@@ -41,6 +41,8 @@ DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", "mu_micro", "mu_tissue", "chi_per_d
 #: a :class:`SnapshotDumper` draws in this many background processes at most (one per core; each takes whole
 #: fields, so that its frames are those drawn in the foreground)
 PICTURE_PROCESSES = 2
+#: scheduling niceness of the picture processes: they never slow the simulation's own start and kernels
+PICTURE_NICENESS = 10
 
 
 def _time_label(t_day: float) -> str:
@@ -191,6 +193,8 @@ def _serve() -> None:
     ``("ok", gifs)`` or ``("error", traceback)`` on stdout (anything else printed goes to stderr)."""
     reply_to = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
+    if hasattr(os, "nice"):
+        os.nice(PICTURE_NICENESS)       # the simulating process first: pictures take the idle cores
     source = sys.stdin.buffer
     painter, error = None, None
     while True:

@@ -117,11 +117,12 @@ def test_quick_report_contents(quick_report):
     assert len(report["targets"]) == 8 and all(not t["applies"] for t in report["targets"])
     # end to end: every phase of the breakdown is there, and the phases add up to the process's wall
     e2e = s["e2e"]
-    for case in (e2e["main_job"], e2e["no_pictures"], e2e["fine"]):
+    assert "no_pictures" not in e2e           # quick mode: the fine-grid run is the one without pictures
+    for case in (e2e["main_job"], e2e["fine"]):
         assert set(case["phases"]) == set(bench.groups.e2e.PHASES)
         assert sum(case["phases"].values()) == pytest.approx(case["wall_s"], rel=1e-6)
         assert case["phases"]["frontend"] > 0 and case["phases"]["run"] > 0 and case["phases"]["results"] > 0
-    assert e2e["main_job"]["phases"]["pictures"] > 0 and e2e["no_pictures"]["phases"]["pictures"] == 0
+    assert e2e["main_job"]["phases"]["pictures"] > 0 and e2e["fine"]["phases"]["pictures"] == 0
     assert e2e["fine"]["ratio"] == e2e["fine"]["wall_s"] / e2e["fine"]["kernel_only_s"]
     st = s["startup"]
     assert {"advance_adaptive", "beam_solve"} <= set(st["frontend_per_kernel"]) and 0 < st["startup_s"]

@@ -65,7 +65,8 @@ def e2e(ctx: Context) -> tuple[list, dict]:
         first = None if quick else case("pictures, first run", years, main)    # quick: one run of each
         out["main_job"] = case("pictures, second run", years, main)
         out["main_job"]["first_wall_s"] = first["wall_s"] if first else None
-        out["no_pictures"] = case("--no-dumps, second run", [*years, "--no-dumps"], main)
+        if not quick:       # quick: the fine-grid case below is the run without pictures
+            out["no_pictures"] = case("--no-dumps, second run", [*years, "--no-dumps"], main)
         fine_args = ["--spacing-mm", str(spacing), "--years", f"{fine_years:g}", "--stimulus", "micro", "--no-dumps"]
         osteoporosis_run(spacing, 10.0 / 365.0)                  # this process's kernels: compiled, then timed warm
         alone = osteoporosis_run(spacing, fine_years)
