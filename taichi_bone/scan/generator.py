@@ -36,7 +36,7 @@ from taichi_bone.scan.presets import GENERATOR_VERSION, PIXEL_UM_RANGE, ScanPara
 from taichi_bone.section import Section
 
 #: Named child streams of the seed (SCAN_RECIPE §5); the numbers are spawn keys and never change.
-STREAMS = {"contour": 0, "sites": 1, "attributes": 2, "fields": 3, "noise": 4}
+STREAMS = {"contour": 0, "sites": 1, "attributes": 2, "fields": 3, "noise": 4, "ct": 5}
 
 LATTICE_MM = 0.025          # fixed lattice for the distance transforms (s, d_m), SCAN_RECIPE §6.1
 A_VK_MM2 = 1.9e-3           # expected Volkmann channel area (SCAN_RECIPE §4 step 5)

@@ -28,17 +28,17 @@ def _first_line(exc: Exception) -> str:
     text = str(exc).strip()
     return text.splitlines()[0].rstrip(".") if text else type(exc).__name__
 
-def check_pixel_um(pixel_um, origin: str) -> float:
-    """Validate a pixel size (µm); ``origin`` says where it came from, for the message."""
+def check_pixel_um(pixel_um, origin: str, limits=PIXEL_UM_LIMITS, what: str = "a midshaft microradiograph") -> float:
+    """Validate a pixel size (µm) against ``limits``; ``origin`` says where it came from, for the message."""
     try:
         h = float(pixel_um)
     except (TypeError, ValueError):
         raise BadInput(f"pixel size ({origin}) must be a number of µm, got {pixel_um!r}") from None
-    lo, hi = PIXEL_UM_LIMITS
+    lo, hi = limits
     if not (np.isfinite(h) and lo <= h <= hi):
         hint = " (probably a default dpi in the file)" if origin.startswith("file") else ""
-        raise BadInput(f"pixel size {h:g} µm ({origin}){hint} is outside the plausible {lo:g}–{hi:g} µm for a "
-                       "midshaft microradiograph; pass the true pixel size with pixel_um")
+        raise BadInput(f"pixel size {h:g} µm ({origin}){hint} is outside the plausible {lo:g}–{hi:g} µm for "
+                       f"{what}; pass the true pixel size with pixel_um")
     return h
 
 
@@ -85,12 +85,11 @@ def to_grey(arr: np.ndarray) -> np.ndarray:
     return a
 
 
-def load_image(path, pixel_um: float | None = None):
-    """Read a scan image.
+def read_image_file(path):
+    """Pixels and file pixel size of a PNG/TIFF/BMP read by imageio, without the plausibility check.
 
     Returns:
-        (image (H, W) bool or float64, pixel_um, info dict with 'source', 'pixel_source', 'file_meta').
-    Raises BadInput for a missing/unreadable/empty file and a missing or implausible pixel size.
+        (image (H, W) bool or float64, pixel_um or None, its source or None, our PNG text metadata dict).
     """
     path = Path(path)
     if not path.is_file():
@@ -108,15 +107,27 @@ def load_image(path, pixel_um: float | None = None):
         png_meta = read_png_metadata(path)
     except OSError:
         png_meta = {"pixel_um": None, "text": {}}
+    fh, src = _file_pixel_um(path, png_meta)
+    return img, fh, src, png_meta.get("text", {})
+
+
+def load_image(path, pixel_um: float | None = None):
+    """Read a scan image.
+
+    Returns:
+        (image (H, W) bool or float64, pixel_um, info dict with 'source', 'pixel_source', 'file_meta').
+    Raises BadInput for a missing/unreadable/empty file and a missing or implausible pixel size.
+    """
+    path = Path(path)
+    img, fh, src, text = read_image_file(path)
     if pixel_um is not None:
         h, src = check_pixel_um(pixel_um, "argument"), "argument"
     else:
-        fh, src = _file_pixel_um(path, png_meta)
         if fh is None:
             raise BadInput(f"the pixel size of {path.name!r} is missing (no pixel-size metadata in the file); pass "
                            "pixel_um, e.g. 7 for the paper's microradiograph")
         h = check_pixel_um(fh, src)
-    return img, h, {"source": str(path), "pixel_source": src, "file_meta": png_meta.get("text", {})}
+    return img, h, {"source": str(path), "pixel_source": src, "file_meta": text}
 
 
 # ---------------------------------------------------------------- fbm grids

@@ -15,7 +15,8 @@ import numpy as np
 from scipy import ndimage
 
 from taichi_bone.errors import BadInput
-from taichi_bone.scan import imageops
+from taichi_bone.scan import density, imageops, readers
+from taichi_bone.scan.density import AUTO_DENSITY_PIXEL_UM, DENSITY_PIXEL_UM_LIMITS, References
 from taichi_bone.scan.frame import (
     Orientation,
     coerce_orientation,
@@ -27,7 +28,6 @@ from taichi_bone.scan.loader import (
     GRID_SUFFIXES,
     check_pixel_um,
     load_fbm_grid,
-    load_image,
     save_section,
     to_grey,
 )
@@ -57,6 +57,7 @@ class Stages:
     threshold: float | None
     orientation: Orientation
     info: dict = field(default_factory=dict)
+    overview: np.ndarray | None = None
 
     def save(self, out_dir) -> list[Path]:
         """Write one PNG per stage into ``out_dir`` and return their paths."""
@@ -72,6 +73,8 @@ class Stages:
             iio.imwrite(p, arr)
             paths.append(p)
 
+        if self.overview is not None:
+            put("stage0_selection.png", self.overview)
         put("stage1_image.png", np.round(np.clip(self.image, 0, 1) * 255).astype(np.uint8))
         put("stage2_binary.png", (self.bone * 255).astype(np.uint8))
         put("stage3_mask.png", (self.mask * 255).astype(np.uint8))
@@ -90,6 +93,8 @@ class Stages:
 
 #: fbm values this close to 0 or 1 are disk-sum round-off and are snapped to 0 or 1 (see prepare()).
 FBM_ROUNDOFF = 2e-6
+#: Upper bound of the density path's marrow floor (three noise SDs of the disk-averaged marrow fbm).
+MAX_MARROW_FLOOR = 0.05
 
 def binarise(img: np.ndarray, threshold="otsu", bone_bright: bool = True, mask: np.ndarray | None = None):
     """Bone mask from a grey image (MODEL_SPEC §12 step 2). Returns (bone (H, W) bool, level or None).
@@ -131,53 +136,214 @@ def _scaled(img: np.ndarray, bone_bright: bool) -> np.ndarray:
     return a if bone_bright else 1.0 - a
 
 
-def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None = None, threshold="otsu",
-            orientation=None, save_stages: bool = True, bone_bright: bool = True, smoothing_um: float = 0.0,
-            closing_mm: float = 0.4, mask: np.ndarray | None = None, fbm_method: str = "field",
-            section_width_mm=SECTION_WIDTH_MM, disk_diameter_mm: float = 2.0, origin=None):
-    """Scan (file or array) → (Section on the model grid, Stages) (MODEL_SPEC §12).
-
-    Args:
-        scan: image path (PNG/TIFF/BMP/...) or a 2-D array (then ``pixel_um`` is required).
-        out_dir: if given, writes ``fbm.npy``, ``section.json`` and (``save_stages``) stage PNGs.
-        spacing_mm: model grid spacing (mm), at least the pixel size (0.8 mm: the paper's).
-        pixel_um: pixel size (µm); default from the file's metadata.
-        threshold: 'otsu' (whole image, then again inside M), a grey level, or 'binary'.
-        orientation: None (file frame, else estimated), 'auto', (rotation_deg, mirror),
-            {'rotation_deg': .., 'mirror': ..}, {'anterior': 'up', 'medial': 'left'} or an Orientation.
-        bone_bright: polarity (bone bright in microradiographs).
-        smoothing_um: optional Gaussian smoothing σ (µm) before thresholding (noisy or coarse scans).
-        closing_mm: closing radius sealing periosteal breaks.
-        mask: optional user sub-periosteal mask (H, W) bool instead of the automatic one.
-        fbm_method: 'field' (FFT pixel map + bicubic sampling) or 'nodes' (disk sums at the nodes).
-        section_width_mm: plausible (min, max) section width, None to skip the check.
-        disk_diameter_mm: averaging disk (2 mm in the paper).
-        origin: model-frame origin: None (the image centre for files whose frame says so, else the
-            centroid of M), 'image_centre', 'centroid' or a (row, col) pixel position.
-    Returns:
-        (Section, Stages). Section.meta holds source, pixel size, threshold, mask size, frame.
-    """
-    if isinstance(scan, (str, Path)):
-        p = Path(scan)
-        img, hum, info = load_image(p, pixel_um)
-    else:
-        img = to_grey(np.asarray(scan))
-        if pixel_um is None:
-            raise BadInput("the pixel size is missing for an array scan; pass pixel_um (µm)")
-        hum = check_pixel_um(pixel_um, "argument")
-        info = {"source": "array", "pixel_source": "argument", "file_meta": {}}
-    h = hum * 1e-3
+def _check_spacing(spacing_mm) -> float:
     try:
         spacing_mm = float(spacing_mm)
     except (TypeError, ValueError):
         raise BadInput(f"spacing_mm must be a number of mm, got {spacing_mm!r}") from None
     if not (np.isfinite(spacing_mm) and spacing_mm > 0):
         raise BadInput(f"spacing_mm must be positive, got {spacing_mm}")
+    return spacing_mm
+
+
+def choose_method(fbm_method: str, pixel_um, units: str, binary_image: bool) -> tuple[str, str]:
+    """The fbm method to use and why ('auto' reads density for CT in HU and for pixels above 40 µm)."""
+    if fbm_method not in ("auto", "field", "nodes", "density"):
+        raise BadInput(f"fbm_method {fbm_method!r} not understood; use 'auto', 'field', 'nodes' or 'density'")
+    if fbm_method != "auto":
+        return fbm_method, "asked for"
+    if binary_image:
+        return "field", "auto: the image is already binary"
+    if units == "HU":
+        return "density", "auto: a CT slice in Hounsfield units"
+    try:
+        coarse = float(pixel_um) > AUTO_DENSITY_PIXEL_UM
+    except (TypeError, ValueError):
+        coarse = False
+    if coarse:
+        return "density", (f"auto: {float(pixel_um):g} µm pixels are coarser than {AUTO_DENSITY_PIXEL_UM:g} µm, "
+                           "where a threshold no longer sees the canals")
+    return "field", f"auto: pixels of at most {AUTO_DENSITY_PIXEL_UM:g} µm resolve the canals"
+
+
+def _density_orientation(orientation, patient, side_of_femur, mask, h):
+    """Orientation of the density path: given, else from the DICOM patient axes and the femur's side, else estimated."""
+    if orientation is not None:
+        o = coerce_orientation(orientation, None)
+        return (estimate_orientation(mask, h) if o == "auto" else (o, {}))
+    if patient is not None and side_of_femur is not None:
+        ant = np.asarray(patient["anterior_uv"], float)
+        left = np.asarray(patient["left_uv"], float)
+        medial = left if side_of_femur == "right" else -left     # the medial side faces the body's midline
+        o = Orientation.from_directions(float(np.degrees(np.arctan2(ant[1], ant[0]))),
+                                        float(np.degrees(np.arctan2(medial[1], medial[0]))), source="file")
+        return o, {"medial_side": f"towards the other femur ({side_of_femur} femur, {patient['source']})"}
+    return estimate_orientation(mask, h)
+
+
+def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stages, closing_mm, section_width_mm,
+                     disk_diameter_mm, origin, side, point, references, patient, units, series):
+    """The density path of :func:`prepare` (docs/scans.md §7.2-§7.3)."""
+    spacing_mm = _check_spacing(spacing_mm)
+    h_nat = hum * 1e-3
+    radius_mm = 0.5 * disk_diameter_mm
+    if img.dtype == bool:
+        img = img.astype(np.float64)
+    if side is None and point is None and info.get("side") is not None:
+        side = info["side"]
+    m_given, b_given, _, _ = references.given()
+    level = 0.5 * (m_given + b_given) if (m_given is not None and b_given is not None) else \
+        density._otsu_level(img, units)
+    lab, cands, skipped = density.bone_candidates(img, h_nat, level)
+    chosen, how = density.choose_femur(cands, side=side, point=point, patient=patient)
+    how["detection_level"] = float(level)
+    if skipped:
+        how["skipped_elongated_regions_mm2"] = [round(c.area_mm2, 1) for c in skipped]
+    side_of_femur = side if side is not None else density.femur_side(chosen, cands, patient)
+    pad = int(np.ceil((radius_mm + 4.0) / h_nat))
+    b = chosen.bbox
+    r0, r1 = b[0].start - pad, b[0].stop + pad
+    c0, c1 = b[1].start - pad, b[1].stop + pad
+    if r0 < 0 or c0 < 0 or r1 > img.shape[0] or c1 > img.shape[1]:
+        raise BadInput(f"the chosen bone lies within {radius_mm + 4.0:g} mm of the image border (a cropped "
+                       "section?); give a slice with tissue all around the femur")
+    crop = img[r0:r1, c0:c1]
+    lab_c = lab[r0:r1, c0:c1] == chosen.label
+    seed = ndimage.binary_fill_holes(lab_c)
+    res = density.density_field(crop, seed, h_nat, references, closing_mm, radius_mm)
+    m, h, k = res.mask, res.pixel_mm, res.levels["upsampling"]
+    rows_m = np.nonzero(m.any(axis=1))[0]
+    cols_m = np.nonzero(m.any(axis=0))[0]
+    width = max(rows_m[-1] - rows_m[0] + 1, cols_m[-1] - cols_m[0] + 1) * h
+    if section_width_mm is not None and not (section_width_mm[0] <= width <= section_width_mm[1]):
+        raise BadInput(f"the chosen bone is {width:.1f} mm wide at {hum:g} µm pixels, outside the plausible "
+                       f"{section_width_mm[0]:g}–{section_width_mm[1]:g} mm for a femoral midshaft; check the "
+                       "pixel size (pixel_um) or choose the femur with --side/--point")
+    ratio = density.axis_ratio(m)
+    if ratio > density.MAX_AXIS_RATIO:
+        raise BadInput(f"the outline is elliptical with axis ratio {ratio:.2f} (a femoral midshaft is below "
+                       f"{density.MAX_AXIS_RATIO:g}), so the cut looks oblique; reslice the scan perpendicular to "
+                       "the shaft")
+    o, extra = _density_orientation(orientation, patient, side_of_femur, m, h)
+
+    def to_work(rc):      # native pixel (row, col) of the slice -> working pixel of the crop
+        return ((float(rc[0]) - r0 + 0.5) * k - 0.5, (float(rc[1]) - c0 + 0.5) * k - 0.5)
+
+    if origin is None or origin == "centroid":
+        rr, cc = np.nonzero(m)
+        origin_rc = (float(rr.mean()), float(cc.mean()))
+        extra["origin"] = "centroid of the sub-periosteal mask"
+    elif isinstance(origin, str):
+        raise BadInput(f"origin {origin!r} not understood for a density scan; use 'centroid' or (row, col)")
+    else:
+        origin_rc = to_work(origin)
+        extra["origin"] = "given pixel position"
+    y0, z0, inside, rows, cols = node_grid(m, h, spacing_mm, origin_rc, o)
+    grid = np.full(inside.shape, np.nan)
+    grid[inside] = imageops.sample_cubic(res.fbm_pixels, m, rows[inside], cols[inside])
+    # nodes within three noise SDs of zero are marrow: a spurious fbm of 1e-3 grows over decades (see FBM_ROUNDOFF)
+    floor = min(MAX_MARROW_FLOOR, max(FBM_ROUNDOFF, 3.0 * res.levels["marrow_fbm_noise_sd"]))
+    vals = grid[inside]
+    vals[vals < floor] = 0.0
+    grid[inside] = vals
+    lv = {key: (float(v) if isinstance(v, (float, np.floating)) else v) for key, v in res.levels.items()}
+    frame_origin_native = (r0 + (origin_rc[0] + 0.5) / k - 0.5, c0 + (origin_rc[1] + 0.5) / k - 0.5)
+    meta = {"source": info["source"], "pixel_um": hum, "pixel_source": info["pixel_source"], "units": units,
+            "fbm_method": "density", "fbm_method_reason": info.get("fbm_method_reason", ""),
+            "references": lv, "selection": {**how, "side": side_of_femur, "chosen_area_mm2": chosen.area_mm2},
+            "axis_ratio": ratio, "marrow_floor_fbm": floor,
+            "mask_pixels": int(m.sum()), "mask_area_mm2": float(m.sum() * h * h), "section_width_mm": float(width),
+            "nodes_inside": int(inside.sum()), "spacing_mm": spacing_mm, "disk_diameter_mm": disk_diameter_mm,
+            "frame": frame_meta(o, frame_origin_native, h_nat, extra)}
+    for key in ("n_slices", "slice_index"):
+        if key in info:
+            meta[key] = info[key]
+    if info.get("file_meta"):
+        meta["scan_meta"] = info["file_meta"]
+    section = Section(fbm=grid, spacing_mm=spacing_mm, y0_mm=y0, z0_mm=z0, meta=meta)
+    lo, hi = res.levels["marrow"], res.levels["bone"]
+    shown = np.clip((res.image - lo) / (hi - lo), 0.0, 1.0)
+    stages = Stages(image=shown, bone=res.edge, mask=m, fbm_pixels=res.fbm_pixels, section=section, pixel_um=1e3 * h,
+                    threshold=float(res.levels["edge_level"]), orientation=o, info=info,
+                    overview=density.overview_rgb(img, lab, chosen, cands, units))
+    if out_dir is not None:
+        save_section(section, out_dir)
+        if save_stages:
+            stages.save(out_dir)
+    return section, stages
+
+
+def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None = None, threshold="otsu",
+            orientation=None, save_stages: bool = True, bone_bright: bool = True, smoothing_um: float = 0.0,
+            closing_mm: float = 0.4, mask: np.ndarray | None = None, fbm_method: str = "auto",
+            section_width_mm=SECTION_WIDTH_MM, disk_diameter_mm: float = 2.0, origin=None, slice_index=None,
+            side=None, point=None, references: References | None = None):
+    """Scan (file or array) → (Section on the model grid, Stages) (MODEL_SPEC §12; docs/scans.md §7).
+
+    Args:
+        scan: image path (PNG/TIFF/BMP, multi-page TIFF, DICOM file or series folder) or a 2-D array
+            (then ``pixel_um`` is required).
+        out_dir: if given, writes ``fbm.npy``, ``section.json`` and (``save_stages``) stage PNGs.
+        spacing_mm: model grid spacing (mm), at least the pixel size on the binary path (0.8 mm: the paper's).
+        pixel_um: pixel size (µm); default from the file's metadata (overrides it when given).
+        threshold: 'otsu' (whole image, then again inside M), a grey level, or 'binary'.
+        orientation: None (file frame, else estimated), 'auto', (rotation_deg, mirror),
+            {'rotation_deg': .., 'mirror': ..}, {'anterior': 'up', 'medial': 'left'} or an Orientation.
+        bone_bright: polarity (bone bright in microradiographs).
+        smoothing_um: optional Gaussian smoothing σ (µm) before thresholding (noisy or coarse scans).
+        closing_mm: closing radius sealing periosteal breaks.
+        mask: optional user sub-periosteal mask (H, W) bool instead of the automatic one (binary path).
+        fbm_method: 'auto' (density for CT in HU or pixels above AUTO_DENSITY_PIXEL_UM, else 'field'),
+            'field' (binarise; FFT pixel map + bicubic sampling), 'nodes' (binarise; disk sums at the
+            nodes) or 'density' (linear map between the marrow and bone references, docs/scans.md §7.2).
+        section_width_mm: plausible (min, max) section width, None to skip the check.
+        disk_diameter_mm: averaging disk (2 mm in the paper).
+        origin: model-frame origin: None (the image centre for files whose frame says so, else the
+            centroid of M), 'image_centre', 'centroid' or a (row, col) pixel position of the slice.
+        slice_index: the slice of a stack, multi-frame DICOM or series folder (0-based).
+        side: 'left' or 'right': the femur to take from a slice with both thighs (density path).
+        point: (row, col) pixel inside the femur to take (density path).
+        references: the density references (:class:`~taichi_bone.scan.density.References`); default
+            estimated from the image.
+    Returns:
+        (Section, Stages). Section.meta holds source, pixel size, method, references, mask size, frame.
+    """
+    patient = None
+    units = "grey"
+    series = None
+    if isinstance(scan, (str, Path)):
+        si = readers.read_scan(Path(scan), slice_index)
+        img, units, patient, series = si.image, si.units, si.patient, si.series
+        if pixel_um is not None:
+            file_um, src = pixel_um, "argument"
+        elif si.pixel_um is None:
+            raise BadInput(f"the pixel size of {Path(scan).name!r} is missing (no pixel-size metadata in the file); "
+                           "pass it with --pixel-um (pixel_um), e.g. 7 for the paper's microradiograph")
+        else:
+            file_um, src = si.pixel_um, si.pixel_source
+        info = {"source": si.source, "pixel_source": src, "file_meta": si.file_meta, "units": units,
+                "n_slices": si.n_slices, "slice_index": si.slice_index}
+    else:
+        img = to_grey(np.asarray(scan))
+        if pixel_um is None:
+            raise BadInput("the pixel size is missing for an array scan; pass pixel_um (µm)")
+        file_um, src = pixel_um, "argument"
+        info = {"source": "array", "pixel_source": "argument", "file_meta": {}}
+    method, why = choose_method(fbm_method, file_um, units, img.dtype == bool)
+    info["fbm_method_reason"] = why
+    if method == "density":
+        hum = check_pixel_um(file_um, src, DENSITY_PIXEL_UM_LIMITS, "a bone scan")
+        return _prepare_density(img, hum, info, out_dir=out_dir, spacing_mm=spacing_mm, orientation=orientation,
+                                save_stages=save_stages, closing_mm=closing_mm, section_width_mm=section_width_mm,
+                                disk_diameter_mm=disk_diameter_mm, origin=origin, side=side, point=point,
+                                references=references or References(), patient=patient, units=units, series=series)
+    fbm_method = method
+    hum = check_pixel_um(file_um, src)
+    h = hum * 1e-3
+    spacing_mm = _check_spacing(spacing_mm)
     if spacing_mm < h:
         raise BadInput(f"grid spacing {spacing_mm} mm is smaller than a pixel ({hum:g} µm); use spacing_mm >= "
                        f"{h:g}")
-    if fbm_method not in ("field", "nodes"):
-        raise BadInput(f"fbm_method {fbm_method!r} not understood; use 'field' or 'nodes'")
     radius_mm = 0.5 * disk_diameter_mm
     imageops.check_image_fits_disk(img.shape, h, radius_mm)
     if img.dtype != bool and smoothing_um > 0:
@@ -260,6 +426,7 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
             "threshold": None if t is None else float(t), "threshold_method": str(threshold),
             "mask_pixels": int(m.sum()), "mask_area_mm2": float(m.sum() * h * h), "section_width_mm": float(width),
             "nodes_inside": int(inside.sum()), "spacing_mm": spacing_mm, "fbm_method": fbm_method,
+            "fbm_method_reason": why,
             "disk_diameter_mm": disk_diameter_mm, "frame": frame_meta(o, origin_rc, h, extra)}
     if fmeta:
         meta["scan_meta"] = {k: v for k, v in fmeta.items() if k != "frame"}

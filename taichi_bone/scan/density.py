@@ -1,0 +1,351 @@
+"""fbm by density for scans whose pixels do not resolve the cortical pores (docs/scans.md §7.2).
+
+A clinical CT pixel (0.3–1 mm) holds hundreds of Haversian canals (≈ 40 µm), so binarising it
+would call the cortex solid. Instead the value of each pixel is read as a volume fraction of
+bone between two references: marrow (fbm = 0) and fully mineralised bone (fbm = 1),
+
+    b(x) = (I(x) − I_marrow) / (I_bone − I_marrow),
+
+and fbm is the same 2 mm disk average restricted to the sub-periosteal mask ``M`` as on the binary
+path (P §2.5), sampled on the model grid by the same cubic rule.
+
+Partial volume at the periosteum. The scanner blurs the bone's edge into the soft tissue around
+it, so ``M`` is drawn at half the step between the soft tissue and the cortex (where a blurred
+step crosses its mid level: the true edge for any symmetric blur), and the bone mass blurred out
+of ``M`` is counted back: with ``I_out`` the soft-tissue level, blurring conserves the sum of
+``I − I_out``, so
+
+    mean over M∩D of I = Σ_D (I − I_out) / Σ_D M + I_out,
+
+summed over the disk D including the blurred band just outside ``M``. Neither the outline nor the
+rim's fbm is pulled down by the blur, and the blur width need not be known.
+
+The slice is first cut to the chosen bone and linearly interpolated to a working pixel of at most
+50 µm, so that the mask's outline and the 2 mm disk are as smooth as on the binary path.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from taichi_bone.errors import BadInput
+from taichi_bone.scan import imageops
+
+#: Above this pixel size (µm) ``fbm_method='auto'`` reads density instead of binarising: the median
+#: Haversian canal is about 40 µm across (P §2.5; docs/scans.md §3.2), so coarser pixels mix every
+#: canal with bone and a threshold counts them as bone.
+AUTO_DENSITY_PIXEL_UM = 40.0
+#: Plausible pixel sizes (µm) for the density path (µCT to clinical CT).
+DENSITY_PIXEL_UM_LIMITS = (2.0, 2000.0)
+#: Working pixel (mm) the slice is interpolated to before the mask and the disk average.
+WORK_PIXEL_MM = 0.05
+#: Fully mineralised bone matrix (mg HA/cm³), the default bone reference with a phantom calibration.
+BONE_MATRIX_MGHA = 1200.0
+#: Porosity assumed for the densest 1 % of the section's 2 mm disks when the bone reference is
+#: estimated from the image: subperiosteal compact bone, 1–3 % (docs/scans.md §3.2).
+DENSE_CORTEX_POROSITY = 0.02
+#: Bones smaller than this (mm², filled outline) are not candidates for the femur.
+MIN_BONE_AREA_MM2 = 20.0
+#: Two candidates closer in area than this ratio are "equal": the femur must be chosen by side or point.
+EQUAL_BONES_RATIO = 0.95
+#: Regions more elongated than this (principal-axis ratio) are not bone sections (the CT table, a couch pad).
+MAX_CANDIDATE_ELONGATION = 3.0
+#: A femoral midshaft outline more elliptical than this is refused as an oblique cut (docs/scans.md §7.3).
+MAX_AXIS_RATIO = 1.35
+
+
+@dataclass(frozen=True)
+class References:
+    """The two references of the linear density map, in the image's units or in mg HA/cm³.
+
+    Attributes:
+        marrow: image value of marrow (fbm = 0), e.g. a phantom's or a region's mean HU; None: estimated.
+        bone: image value of fully mineralised bone (fbm = 1); None: from ``bone_mgha`` with a
+            calibration, else estimated.
+        calibration: (slope, intercept) of a phantom calibration, density (mg HA/cm³) = slope·value +
+            intercept; with it ``bone_mgha`` and ``marrow_mgha`` give the references.
+        bone_mgha: fully mineralised bone matrix density (mg HA/cm³), used with ``calibration``.
+        marrow_mgha: marrow density (mg HA/cm³), used with ``calibration``; None: estimated.
+    """
+
+    marrow: float | None = None
+    bone: float | None = None
+    calibration: tuple | None = None
+    bone_mgha: float = BONE_MATRIX_MGHA
+    marrow_mgha: float | None = None
+
+    def __post_init__(self):
+        if self.marrow is not None and self.bone is not None and not self.bone > self.marrow:
+            raise BadInput(f"the density references are in the wrong order: bone ({self.bone:g}) must lie above "
+                           f"marrow ({self.marrow:g}); swap --hu-bone and --hu-marrow")
+        if self.calibration is not None:
+            if len(self.calibration) != 2 or not float(self.calibration[0]) > 0:
+                raise BadInput(f"the calibration {self.calibration!r} must be (slope > 0, intercept) of density = "
+                               "slope·value + intercept; give --hu-calibration SLOPE,INTERCEPT")
+            if self.marrow_mgha is not None and not self.bone_mgha > self.marrow_mgha:
+                raise BadInput(f"the density references are in the wrong order: bone ({self.bone_mgha:g} mg HA/cm³) "
+                               f"must lie above marrow ({self.marrow_mgha:g}); swap --bone-mgha and --marrow-mgha")
+
+    def given(self) -> tuple[float | None, float | None, str, str]:
+        """(marrow, bone) in image units where the user fixed them (None otherwise) and their sources."""
+        m, b = self.marrow, self.bone
+        ms = "given" if m is not None else "estimated"
+        bs = "given" if b is not None else "estimated"
+        if self.calibration is not None:
+            slope, icpt = (float(v) for v in self.calibration)
+            if b is None:
+                b, bs = (self.bone_mgha - icpt) / slope, f"{self.bone_mgha:g} mg HA/cm³ by the calibration"
+            if m is None and self.marrow_mgha is not None:
+                m, ms = (self.marrow_mgha - icpt) / slope, f"{self.marrow_mgha:g} mg HA/cm³ by the calibration"
+        return m, b, ms, bs
+
+
+# ---------------------------------------------------------------- the femur among the bones
+
+
+@dataclass
+class Candidate:
+    """A bone region of the slice (native pixels)."""
+
+    label: int
+    area_mm2: float
+    centroid_rc: tuple
+    bbox: tuple
+    elongation: float
+
+
+def _elongation(rr, cc) -> float:
+    if rr.size < 3:
+        return np.inf
+    w = np.linalg.eigvalsh(np.cov(np.stack([rr, cc]).astype(np.float64)))
+    return float(np.sqrt(w[1] / max(w[0], 1e-12)))
+
+
+def bone_candidates(img: np.ndarray, pixel_mm: float, level: float):
+    """Bone regions: 8-connected components of ``img >= level`` with holes filled, larger than MIN_BONE_AREA_MM2.
+
+    Returns (label image, candidates sorted by area, largest first, skipped elongated regions).
+    """
+    lab, n = ndimage.label(img >= level, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    boxes = ndimage.find_objects(lab)
+    out, skipped = [], []
+    for k in np.nonzero(sizes * pixel_mm ** 2 >= 0.25 * MIN_BONE_AREA_MM2)[0]:
+        if k == 0:
+            continue
+        box = boxes[k - 1]
+        filled = ndimage.binary_fill_holes(lab[box] == k)
+        area = float(filled.sum() * pixel_mm ** 2)
+        if area < MIN_BONE_AREA_MM2:
+            continue
+        fr, fc = np.nonzero(filled)
+        el = _elongation(fr, fc)
+        cand = Candidate(int(k), area, (float(fr.mean() + box[0].start), float(fc.mean() + box[1].start)), box, el)
+        (skipped if el > MAX_CANDIDATE_ELONGATION else out).append(cand)
+    out.sort(key=lambda c: -c.area_mm2)
+    return lab, out, skipped
+
+
+def choose_femur(cands, side=None, point=None, patient=None, shape=None):
+    """Pick the femur among the candidates: by ``point`` (row, col), by ``side`` ('left'/'right'), else the largest.
+
+    Returns (candidate, a dict saying how it was chosen).
+    """
+    if not cands:
+        raise BadInput("no bone was found: no dense region of the slice covers 20 mm²; check that the slice shows "
+                       "the femoral shaft and that the image is in HU (or give the references)")
+    areas = [round(c.area_mm2, 1) for c in cands]
+    if point is not None:
+        r, c = (float(v) for v in point)
+        for cand in cands:
+            b = cand.bbox
+            if b[0].start <= r < b[0].stop and b[1].start <= c < b[1].stop:
+                return cand, {"how": f"the bone around the given point ({r:g}, {c:g})", "areas_mm2": areas}
+        raise BadInput(f"the point (row {r:g}, col {c:g}) is not inside any bone of the slice; give a pixel inside "
+                       "the femur (--point ROW,COL)")
+    if side is not None:
+        side = str(side).lower()
+        if side not in ("left", "right"):
+            raise BadInput(f"side {side!r} not understood; use --side left or --side right")
+        left_uv = np.asarray(patient["left_uv"]) if patient else np.array([1.0, 0.0])
+        src = patient.get("source", "file") if patient else "assumed radiological (patient's left at image right)"
+        two = cands[:2]
+        if len(two) == 1:
+            return two[0], {"how": f"the only bone of the slice, taken as the {side} femur", "areas_mm2": areas,
+                            "left_direction": src}
+        mid = np.mean([t.centroid_rc for t in two], axis=0)
+
+        def towards_left(cand):
+            d = np.asarray(cand.centroid_rc) - mid
+            return float(d[1] * left_uv[0] - d[0] * left_uv[1])    # (col, -row) · left
+
+        pick = max(two, key=towards_left) if side == "left" else min(two, key=towards_left)
+        return pick, {"how": f"the {side} femur of the two largest bones (patient left from {src})",
+                      "areas_mm2": areas, "left_direction": src}
+    if len(cands) > 1 and cands[1].area_mm2 >= EQUAL_BONES_RATIO * cands[0].area_mm2:
+        raise BadInput(f"the slice shows two bones of nearly equal size ({cands[0].area_mm2:.0f} and "
+                       f"{cands[1].area_mm2:.0f} mm²), so the femur cannot be chosen by size; give --side left|right "
+                       "or --point ROW,COL")
+    how = ("the only bone of the slice" if len(cands) == 1 else
+           f"the largest of {len(cands)} bones ({cands[0].area_mm2:.0f} mm²; next {cands[1].area_mm2:.0f} mm²): "
+           "give --side or --point to choose another")
+    return cands[0], {"how": how, "areas_mm2": areas}
+
+
+def femur_side(cand, cands, patient) -> str | None:
+    """'left'/'right' of a femur from its place beside the other large bone and the patient's left direction."""
+    others = [c for c in cands[:2] if c is not cand]
+    if not others or patient is None:
+        return None
+    d = np.asarray(cand.centroid_rc) - np.asarray(others[0].centroid_rc)
+    left_uv = np.asarray(patient["left_uv"])
+    return "left" if d[1] * left_uv[0] - d[0] * left_uv[1] > 0 else "right"
+
+
+# ---------------------------------------------------------------- density → fbm
+
+
+def _otsu_level(img: np.ndarray, units: str) -> float:
+    """Bone detection level: Otsu over the body (HU > −300 in CT, so air and lung do not count), else the image."""
+    v = img[img > -300.0] if units == "HU" else img.ravel()
+    if v.size == 0:
+        raise BadInput("the slice holds no tissue denser than -300 HU (only air); give a slice through the thigh")
+    t = imageops.otsu_threshold(v)
+    return max(t, 150.0) if units == "HU" else t
+
+
+def upsample(img: np.ndarray, k: int, order: int = 1) -> np.ndarray:
+    """Interpolate to k× finer pixels on the same field of view (pixel centres at (i + ½)/k − ½)."""
+    if k == 1:
+        return img.astype(np.float64, copy=True)
+    return ndimage.zoom(img.astype(np.float64), k, order=order, mode="nearest", grid_mode=True)
+
+
+def _edt_mm(mask: np.ndarray, h: float) -> np.ndarray:
+    return ndimage.distance_transform_edt(mask) * h
+
+
+@dataclass
+class DensityResult:
+    """What :func:`density_field` found (working pixels of the crop).
+
+    Attributes:
+        fbm_pixels: (H, W) float64 pixel fbm map, NaN outside ``mask``.
+        mask: (H, W) bool sub-periosteal mask M; edge: (H, W) bool pixels above the edge level.
+        image: (H, W) float64 the interpolated crop (image units); pixel_mm: working pixel (mm).
+        levels: references and levels used (image units) and how each was found.
+    """
+
+    fbm_pixels: np.ndarray
+    mask: np.ndarray
+    edge: np.ndarray
+    image: np.ndarray
+    pixel_mm: float
+    levels: dict
+
+
+def density_field(crop: np.ndarray, seed: np.ndarray, native_mm: float, refs: References, closing_mm: float = 0.4,
+                  radius_mm: float = 1.0) -> DensityResult:
+    """Pixel fbm map of the chosen bone by the linear density map (module docstring).
+
+    Args:
+        crop: (h, w) image values around the bone (native pixels, image units).
+        seed: (h, w) bool the chosen bone region (holes filled) in the same pixels.
+        native_mm: native pixel size (mm).
+        refs: the references (given or to estimate).
+        closing_mm: closing radius of the mask; radius_mm: averaging disk radius (1 mm in P §2.5).
+    """
+    k = max(1, int(np.ceil(native_mm / WORK_PIXEL_MM - 1e-9)))
+    h = native_mm / k
+    img = upsample(crop, k)
+    seed_f = np.repeat(np.repeat(seed, k, axis=0), k, axis=1)
+    m_given, b_given, m_src, b_src = refs.given()
+
+    # soft-tissue level: median of a ring 1.5-3 mm outside the bone, beyond the blur of a clinical scan
+    d_out = _edt_mm(~seed_f, h)
+    ring = (d_out > 1.5) & (d_out <= 3.0)
+    if not ring.any():
+        raise BadInput("the bone fills the slice: there is no tissue around it to set the outer level; give a slice "
+                       "with a margin around the bone")
+    out_level = float(np.median(img[ring]))
+    cortex_level = float(np.percentile(img[seed_f & (img > out_level)], 75)) if (seed_f & (img > out_level)).any() \
+        else out_level
+    if not cortex_level > out_level:
+        raise BadInput("the bone is not denser than the tissue around it; check the slice and the polarity")
+    edge_level = 0.5 * (out_level + cortex_level)     # a blurred step crosses its mid level at the true edge
+    edge = img >= edge_level
+    lab, _ = ndimage.label(edge, structure=np.ones((3, 3), bool))
+    hits = np.bincount(lab[seed_f & edge], minlength=lab.max() + 1)
+    hits[0] = 0
+    if not hits.any():
+        raise BadInput("no bone was found above the edge level inside the chosen region; check the references")
+    mask = imageops.periosteal_mask(lab == int(np.argmax(hits)), h, closing_mm)
+
+    marrow = m_given
+    deep = mask & (_edt_mm(~edge, h) >= max(1.0, 2.0 * native_mm))
+    if marrow is None:
+        if deep.sum() * h * h < 1.0:
+            raise BadInput("the medullary cavity is too small to estimate the marrow reference; give it with "
+                           "--hu-marrow (or --marrow-mgha with --hu-calibration)")
+        marrow = float(np.median(img[deep]))
+        m_src = "estimated: median of the medullary cavity at least 1 mm from the cortex"
+
+    # partial-volume corrected disk mean (module docstring): the band outside M that the blur reaches counts
+    r = imageops.disk_radius_px(h, radius_mm)
+    band = _edt_mm(~mask, h) <= max(1.0, 2.0 * native_mm)
+    excess = np.where(band, img - out_level, 0.0)
+    sl = imageops.mask_bbox(band, r)
+    conv = imageops.DiskConvolver(excess[sl].shape, r)
+    msub = mask[sl]
+    den = conv(msub)[msub].astype(np.float64)
+    num = conv(excess[sl])[msub].astype(np.float64)
+    mean_in = np.full(mask.shape, np.nan)
+    sub = np.full(msub.shape, np.nan)
+    sub[msub] = num / np.maximum(den, 0.5) + out_level
+    mean_in[sl] = sub
+
+    bone = b_given
+    if bone is None:
+        q = float(np.percentile(mean_in[mask], 99))
+        bone = marrow + (q - marrow) / (1.0 - DENSE_CORTEX_POROSITY)
+        b_src = (f"estimated: the densest 1 % of 2 mm disks ({q:.1f}) taken as compact bone of "
+                 f"{100 * DENSE_CORTEX_POROSITY:g} % porosity")
+    if not bone > marrow:
+        raise BadInput(f"the density references are in the wrong order: bone ({bone:g}) must lie above marrow "
+                       f"({marrow:g}); give --hu-bone above --hu-marrow")
+    frac = (mean_in - marrow) / (bone - marrow)
+    # noise of a disk mean: the marrow pixels' robust SD (median absolute deviation) over √(native pixels in the disk)
+    nat = crop[deep[k // 2::k, k // 2::k]]            # native pixel values, not their interpolation
+    mad = float(np.median(np.abs(nat - np.median(nat)))) if nat.size else 0.0
+    noise = 1.4826 * mad / (bone - marrow) / np.sqrt(np.pi * radius_mm ** 2 / native_mm ** 2)
+    fbm = np.where(mask, np.clip(frac, 0.0, 1.0), np.nan)
+    levels = {"marrow": marrow, "marrow_source": m_src, "bone": bone, "bone_source": b_src,
+              "soft_tissue": out_level, "soft_tissue_source": "median of a ring 1.5-3 mm outside the bone",
+              "cortex_p75": cortex_level, "edge_level": edge_level,
+              "edge_level_source": "half way between the soft tissue and the cortex (the edge of a blurred step)",
+              "marrow_fbm_noise_sd": noise, "work_pixel_um": 1e3 * h, "upsampling": k,
+              "references_given": asdict(refs)}
+    return DensityResult(fbm_pixels=fbm, mask=mask, edge=edge & mask, image=img, pixel_mm=h, levels=levels)
+
+
+def axis_ratio(mask: np.ndarray) -> float:
+    """Principal-axis ratio (≥ 1) of a mask's second moments."""
+    rr, cc = np.nonzero(mask)
+    step = max(1, rr.size // 200_000)
+    return _elongation(rr[::step], cc[::step])
+
+
+def overview_rgb(img: np.ndarray, lab: np.ndarray, chosen, cands, units: str) -> np.ndarray:
+    """(H, W, 3) uint8 picture of the whole slice: grey window, the chosen bone red, the other candidates blue."""
+    lo, hi = (-200.0, 1600.0) if units == "HU" else (float(np.percentile(img, 1)), float(np.percentile(img, 99.9)))
+    g = np.clip((img - lo) / max(hi - lo, 1e-12), 0, 1)
+    rgb = np.repeat((g * 255).astype(np.uint8)[..., None], 3, axis=2)
+    for c in cands:
+        sel = lab == c.label
+        if c is chosen:
+            rgb[sel] = (230, 40, 40)
+        else:
+            rgb[sel] = (60, 90, 230)
+    return rgb
