@@ -244,25 +244,68 @@ def cmd_mechanics(args):
     return 0
 
 
+def _floats(text, n, flag):
+    from .errors import BadInput
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n:
+        raise BadInput(f"{flag} expects {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
 def cmd_prepare(args):
     from . import scan
+    from .scan.density import References
     orientation = {}
     if args.rotate_deg is not None:
         orientation["rotation_deg"] = args.rotate_deg
     if args.mirror:
         orientation["mirror"] = True
         orientation.setdefault("rotation_deg", 0.0)
+    refs = References(marrow=args.hu_marrow, bone=args.hu_bone,
+                      calibration=None if args.hu_calibration is None else
+                      tuple(_floats(args.hu_calibration, 2, "--hu-calibration")),
+                      bone_mgha=args.bone_mgha, marrow_mgha=args.marrow_mgha)
+    point = None if args.point is None else tuple(_floats(args.point, 2, "--point"))
     section, _stages = scan.prepare(args.scan, out_dir=args.out, spacing_mm=args.spacing_mm, pixel_um=args.pixel_um,
-                                    threshold=args.threshold, **({"orientation": orientation} if orientation else {}))
-    _say(args, f"wrote {args.out}/fbm.npy: {int(section.mask.sum())} RVEs at {section.spacing_mm} mm")
+                                    threshold=args.threshold, fbm_method=args.fbm_method, slice_index=args.slice,
+                                    side=args.side, point=point, references=refs,
+                                    **({"orientation": orientation} if orientation else {}))
+    m = section.meta
+    _say(args, f"wrote {args.out}/fbm.npy: {int(section.mask.sum())} RVEs at {section.spacing_mm} mm "
+               f"({m['fbm_method']}: {m.get('fbm_method_reason', '')})")
+    if m["fbm_method"] == "density":
+        r = m["references"]
+        _say(args, f"femur: {m['selection']['how']}")
+        _say(args, f"references ({m['units']}): marrow {r['marrow']:.1f} ({r['marrow_source']}); bone {r['bone']:.1f} "
+                   f"({r['bone_source']}); soft tissue {r['soft_tissue']:.1f}")
     return 0
 
 
 def cmd_generate_scan(args):
     from . import scan
-    result = scan.generate_scan(args.preset, args.seed, args.pixel_um, args.out)
-    _say(args, f"wrote {args.out} ({result.n}x{result.n} px at {args.pixel_um:g} um, "
-               f"preset {args.preset}, seed {args.seed}) and its JSON sidecar")
+    from .scan import ct
+    fmt = args.format
+    if fmt == "png":
+        hum = 14.0 if args.pixel_um is None else args.pixel_um
+        result = scan.generate_scan(args.preset, args.seed, hum, args.out)
+        _say(args, f"wrote {args.out} ({result.n}x{result.n} px at {hum:g} um, "
+                   f"preset {args.preset}, seed {args.seed}) and its JSON sidecar")
+    elif fmt == "tiff-stack":
+        hum = 20.0 if args.pixel_um is None else args.pixel_um
+        out = ct.write_tiff_stack(args.preset, args.out, pixel_um=hum, slices=args.slices or 3, seed=args.seed)
+        _say(args, f"wrote {out}: {args.slices or 3} pages of 16-bit uCT-like slices at {hum:g} um (ImageJ metadata)")
+    else:
+        hum = 500.0 if args.pixel_um is None else args.pixel_um
+        params = ct.CTParams(pixel_mm=hum * 1e-3, psf_fwhm_mm=args.psf_mm, noise_hu=args.noise_hu,
+                             seed=args.seed, slices=args.slices or 1, side=args.side, other_scale=args.other_scale,
+                             tilt_deg=args.tilt_deg)
+        out = ct.write_dicom(ct.generate_ct(args.preset, params), args.out, multiframe=args.multiframe)
+        _say(args, f"wrote {out}: synthetic CT of both thighs, {params.slices} slice(s) at {hum:g} um, "
+                   f"blur {params.fwhm_mm:g} mm FWHM, noise {params.noise_hu:g} HU; the {params.side} femur is the "
+                   f"bundled {args.preset} section")
     return 0
 
 
@@ -380,21 +423,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bending-angle-deg", type=float, default=None,
                    help="direction of the bending moment from +y (AP) towards +z (lateral)")
 
-    p = add("prepare", cmd_prepare, "Scan image -> fbm grid: binarise, mask, 2 mm disk average, sample on the "
-                                    "model grid; writes fbm.npy, section.json and stage images.")
-    p.add_argument("scan")
+    p = add("prepare", cmd_prepare, "Scan -> fbm grid: read (PNG/TIFF/DICOM), binarise or read density, mask, "
+                                    "2 mm disk average, sample on the model grid; writes fbm.npy, section.json and "
+                                    "stage images.")
+    p.add_argument("scan", help="image file, multi-page TIFF, DICOM file or DICOM series folder")
     p.add_argument("--out", required=True)
     p.add_argument("--spacing-mm", type=float, default=0.8)
-    p.add_argument("--pixel-um", type=float, default=None, help="pixel size if the file does not store it")
-    p.add_argument("--threshold", default="otsu", help="otsu | binary | a grey level")
+    p.add_argument("--pixel-um", type=float, default=None, help="pixel size (overrides the file's)")
+    p.add_argument("--slice", type=int, default=None, help="slice of a stack, multi-frame file or series (0-based)")
+    p.add_argument("--fbm-method", choices=["auto", "field", "nodes", "density"], default="auto",
+                   help="auto: density for CT in HU or pixels above 40 um, else binarise (field)")
+    p.add_argument("--threshold", default="otsu", help="otsu | binary | a grey level (binary path)")
+    p.add_argument("--side", choices=["left", "right"], default=None, help="which femur of a two-thigh slice")
+    p.add_argument("--point", default=None, metavar="ROW,COL", help="a pixel inside the femur to take")
+    p.add_argument("--hu-marrow", type=float, default=None, help="marrow reference (image units, e.g. HU)")
+    p.add_argument("--hu-bone", type=float, default=None, help="fully mineralised bone reference (image units)")
+    p.add_argument("--hu-calibration", default=None, metavar="SLOPE,INTERCEPT",
+                   help="phantom calibration: mg HA/cm3 = SLOPE * value + INTERCEPT")
+    p.add_argument("--bone-mgha", type=float, default=1200.0,
+                   help="fully mineralised bone matrix density with --hu-calibration (mg HA/cm3, default 1200)")
+    p.add_argument("--marrow-mgha", type=float, default=None, help="marrow density with --hu-calibration")
     p.add_argument("--rotate-deg", type=float, default=None, help="rotation that brings anterior to the image top")
     p.add_argument("--mirror", action="store_true", help="mirror medial/lateral (other side)")
 
-    p = add("generate-scan", cmd_generate_scan, "Generate a seeded synthetic microradiograph (SCAN_RECIPE).")
+    p = add("generate-scan", cmd_generate_scan, "Generate a seeded synthetic scan: microradiograph PNG, uCT TIFF "
+                                                "stack or clinical-CT DICOM of both thighs (docs/scans.md).")
+    p.add_argument("--format", choices=["png", "tiff-stack", "dicom"], default="png")
     p.add_argument("--preset", choices=["young", "elderly"], default="young")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--pixel-um", type=float, default=14.0)
-    p.add_argument("--out", required=True)
+    p.add_argument("--pixel-um", type=float, default=None, help="pixel size (default 14 png, 20 tiff-stack, 500 dicom)")
+    p.add_argument("--slices", type=int, default=None, help="slices (default 3 tiff-stack, 1 dicom)")
+    p.add_argument("--psf-mm", type=float, default=None, help="dicom: blur FWHM (default the pixel size)")
+    p.add_argument("--noise-hu", type=float, default=20.0, help="dicom: noise SD (HU)")
+    p.add_argument("--side", choices=["left", "right"], default="right", help="dicom: the leg of the preset's femur")
+    p.add_argument("--other-scale", type=float, default=0.9, help="dicom: size of the other femur (1: equal)")
+    p.add_argument("--tilt-deg", type=float, default=0.0, help="dicom: obliquity of the cut (degrees)")
+    p.add_argument("--multiframe", action="store_true", help="dicom: all slices as frames of one file")
+    p.add_argument("--out", required=True, help="output file (a folder for a multi-slice DICOM series)")
 
     p = add("figures", cmd_figures, "Reproduce the paper's Figures 4, 6-10 (runs what it needs) with figures.md.",
             (common, cfgp))

@@ -1,5 +1,6 @@
 """Test session set-up: Taichi is initialised once per session (CPU, float64)."""
 import os
+import tempfile
 import warnings
 
 import pytest
@@ -7,6 +8,9 @@ import pytest
 warnings.filterwarnings("ignore", message=".*getdefaultlocale.*", category=DeprecationWarning)
 
 from taichi_bone import runtime  # noqa: E402
+
+# prepared sections are cached on disk: tests use a fresh folder of their own, never the user's cache
+os.environ.setdefault("TAICHI_BONE_CACHE_DIR", tempfile.mkdtemp(prefix="taichi-bone-test-cache-"))
 
 
 def _cuda_available() -> bool:

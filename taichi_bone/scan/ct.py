@@ -19,6 +19,7 @@ rows to posterior, so a right femur appears on the image's left with its medial 
 """
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -99,19 +100,33 @@ class SyntheticCT:
     truth: dict = field(default_factory=dict)
 
 
+@functools.lru_cache(maxsize=2)
 def _source_bone(preset: str):
-    """Binary bone, sub-periosteal mask and pixel size (mm) of the bundled section ``preset``."""
-    from taichi_bone.scan.pipeline import bundled_scan_path, prepare
-    _, st = prepare(bundled_scan_path(preset), threshold="binary", save_stages=False, section_width_mm=None)
-    return st.bone, st.mask, st.pixel_um * 1e-3
+    """Binary bone, sub-periosteal mask and pixel size (mm) of the bundled section ``preset`` (kept per process)."""
+    from taichi_bone.scan.imageops import periosteal_mask
+    from taichi_bone.scan.loader import load_image
+    from taichi_bone.scan.pipeline import bundled_scan_path
+    bone, hum, _ = load_image(bundled_scan_path(preset))
+    h = hum * 1e-3
+    mask = periosteal_mask(bone, h)        # as prepare() finds it (the default 0.4 mm closing)
+    return bone & mask, mask, h
 
 
-def _fine_hu(bone, mask, p: CTParams, h_f: float) -> np.ndarray:
-    """The fine-pixel HU image of the femur, averaged over a CT pixel and blurred by the PSF (float32)."""
+def _fine_hu(bone, mask, p: CTParams, h_f: float):
+    """The femur in HU, averaged over a CT pixel and blurred by the PSF, on pixels of f·h_f (f ≥ 1).
+
+    The image is first block-averaged by f ≈ pixel/8 (still ≥ 8 samples per CT pixel), which is part of
+    the pixel average anyway and makes the blur cheap. Returns (image float32, f).
+    """
+    f = max(1, int(p.pixel_mm / (8.0 * h_f)))
     hu = np.where(mask, np.where(bone, p.hu_bone, p.hu_marrow), p.hu_muscle).astype(np.float32)
-    box = max(1, int(round(p.pixel_mm / h_f)))
+    n = -(-hu.shape[0] // f) * f
+    hu = np.pad(hu, ((0, n - hu.shape[0]), (0, n - hu.shape[1])), constant_values=p.hu_muscle)
+    hu = hu.reshape(n // f, f, n // f, f).mean(axis=(1, 3))
+    hb = h_f * f
+    box = max(1, int(round(p.pixel_mm / hb)))
     hu = ndimage.uniform_filter(hu, box, mode="nearest")
-    return ndimage.gaussian_filter(hu, p.fwhm_mm / 2.355 / h_f, mode="nearest", truncate=3.0)
+    return ndimage.gaussian_filter(hu, p.fwhm_mm / 2.355 / hb, mode="nearest", truncate=3.0), f
 
 
 def _ellipse(x, y, cx, cy, a, b):
@@ -141,9 +156,8 @@ def generate_ct(preset: str = "young", params: CTParams | None = None) -> Synthe
     """A synthetic clinical CT of both thighs whose ``params.side`` femur is the bundled section ``preset``."""
     p = params or CTParams()
     bone, mask, h_f = _source_bone(preset)
-    fine = _fine_hu(bone, mask, p, h_f)
-    nf = fine.shape[0]
-    cf = (nf - 1) / 2.0
+    fine, f = _fine_hu(bone, mask, p, h_f)
+    cf = (bone.shape[0] - 1) / 2.0                      # the section's centre in its own 14 µm pixels
     n = int(round(p.fov_mm / p.pixel_mm))
     c = (n - 1) / 2.0
     body = _body(p, n)
@@ -173,7 +187,8 @@ def generate_ct(preset: str = "young", params: CTParams | None = None) -> Synthe
             dy = (rr - cr) * p.pixel_mm / scale
             ycol = -dx if which == "right" else dx
             fr, fc = cf + dy / h_f, cf + ycol / h_f
-            patch = ndimage.map_coordinates(fine, [fr, fc], order=1, mode="nearest")
+            blocks = [(fr - (f - 1) / 2.0) / f, (fc - (f - 1) / 2.0) / f]    # 14 µm pixel -> block pixel
+            patch = ndimage.map_coordinates(fine, blocks, order=1, mode="nearest")
             img[i0:i1, j0:j1] = patch
             entry[which] = {"centre_rc": [float(cr), float(cc)], "scale": scale}
         if p.noise_hu > 0:

@@ -52,8 +52,11 @@ MIN_BONE_AREA_MM2 = 20.0
 EQUAL_BONES_RATIO = 0.95
 #: Regions more elongated than this (principal-axis ratio) are not bone sections (the CT table, a couch pad).
 MAX_CANDIDATE_ELONGATION = 3.0
-#: A femoral midshaft outline more elliptical than this is refused as an oblique cut (docs/scans.md §7.3).
-MAX_AXIS_RATIO = 1.35
+#: Shaft tilts (degrees) below this are measurement noise and left uncorrected.
+MIN_TILT_DEG = 2.0
+#: A femoral midshaft outline more elliptical than this is refused as an oblique cut (docs/scans.md §7.3); the
+#: pilastric index of a midshaft is 100-120 (docs/scans.md §3.1), its second-moment axis ratio lower.
+MAX_AXIS_RATIO = 1.3
 
 
 @dataclass(frozen=True)
@@ -349,3 +352,53 @@ def overview_rgb(img: np.ndarray, lab: np.ndarray, chosen, cands, units: str) ->
         else:
             rgb[sel] = (60, 90, 230)
     return rgb
+
+
+# ---------------------------------------------------------------- oblique cuts
+
+
+def shaft_tilt(series: dict, index: int, chosen: Candidate, pixel_mm: float, level: float) -> dict | None:
+    """The femoral shaft's tilt from the slice normal, from its centroid in up to two slices on either side.
+
+    A shaft tilted by θ towards the in-plane direction d moves its centroid by tan θ per mm of slice
+    position along d, and the slice cuts it in an outline stretched by 1/cos θ along d. Returns
+    ``{'tilt_deg', 'direction_rc', 'slices_used'}`` or None when no neighbour shows the same bone.
+    """
+    from taichi_bone.scan.readers import read_series_slice
+    pos = series["positions_mm"]
+    pts = [(pos[index], np.asarray(chosen.centroid_rc))]
+    for j in range(max(0, index - 2), min(len(pos), index + 3)):
+        if j == index:
+            continue
+        _, cands, _ = bone_candidates(read_series_slice(series, j), pixel_mm, level)
+        if not cands:
+            continue
+        near = min(cands, key=lambda c: np.hypot(*(np.asarray(c.centroid_rc) - pts[0][1])))
+        if np.hypot(*(np.asarray(near.centroid_rc) - pts[0][1])) * pixel_mm < 10.0:
+            pts.append((pos[j], np.asarray(near.centroid_rc)))
+    if len(pts) < 2:
+        return None
+    z = np.array([p[0] for p in pts])
+    c = np.stack([p[1] for p in pts]) * pixel_mm
+    zc = z - z.mean()
+    slope = (zc[:, None] * (c - c.mean(axis=0))).sum(axis=0) / max((zc ** 2).sum(), 1e-12)   # mm per mm, (row, col)
+    t = float(np.hypot(*slope))
+    d = slope / t if t > 0 else np.array([0.0, 1.0])
+    return {"tilt_deg": float(np.degrees(np.arctan(t))), "direction_rc": [float(d[0]), float(d[1])],
+            "slices_used": len(pts)}
+
+
+def unstretch(crop: np.ndarray, seed: np.ndarray, tilt: dict):
+    """Compress the crop by cos θ along the tilt direction about the bone's centroid: the perpendicular section.
+
+    Returns (crop, seed, {'matrix': R, 'centre': c}) with crop coordinates q_oblique = c + R (q − c).
+    """
+    th = np.radians(tilt["tilt_deg"])
+    d = np.asarray(tilt["direction_rc"], float)
+    r = np.eye(2) + (1.0 / np.cos(th) - 1.0) * np.outer(d, d)
+    rr, cc = np.nonzero(seed)
+    c = np.array([rr.mean(), cc.mean()])
+    off = c - r @ c
+    out = ndimage.affine_transform(crop.astype(np.float64), r, offset=off, order=1, mode="nearest")
+    sd = ndimage.affine_transform(seed.astype(np.float64), r, offset=off, order=1, mode="constant") > 0.5
+    return out, sd, {"matrix": r, "centre": c}

@@ -300,3 +300,37 @@ def site_agreement(a, b) -> float:
     rows_a = set(zip(*(np.asarray(getattr(a, k)).tolist() for k in keys)))
     rows_b = set(zip(*(np.asarray(getattr(b, k)).tolist() for k in keys)))
     return len(rows_a & rows_b) / max(len(rows_a), 1)
+
+
+# ---------------------------------------------------------------- two preparations of one section
+
+
+def grid_difference(ref, other, where: np.ndarray | None = None) -> dict:
+    """Node-by-node comparison of two Sections whose nodes sit at the same model coordinates (docs/scans.md §7.2).
+
+    Args:
+        ref, other: :class:`~taichi_bone.section.Section` on grids of equal spacing and phase.
+        where: optional (ny, nz) bool on ``ref``'s grid: compare only these nodes.
+    Returns:
+        dict: ``mad`` (mean |other − ref| over the nodes inside both), ``mad_cortex`` (over those with
+        ref fbm > 0.5), ``bias`` (mean other − ref), ``max_abs``, ``n_common``, ``only_ref``, ``only_other``.
+    """
+    sp = ref.spacing_mm
+    shift = np.array([(ref.y0_mm - other.y0_mm) / sp, (ref.z0_mm - other.z0_mm) / sp])
+    if not np.isclose(other.spacing_mm, sp) or np.abs(shift - np.rint(shift)).max() > 1e-6:
+        raise ValueError("the two grids differ in spacing or phase; prepare both about the same origin")
+    f, y, z = ref.nodes()
+    if where is not None:
+        keep = np.asarray(where, bool)[ref.mask]
+        f, y, z = f[keep], y[keep], z[keep]
+    i = np.rint((y - other.y0_mm) / sp).astype(np.int64)
+    j = np.rint((z - other.z0_mm) / sp).astype(np.int64)
+    ok = (i >= 0) & (i < other.shape[0]) & (j >= 0) & (j < other.shape[1])
+    g = np.full(f.shape, np.nan)
+    g[ok] = other.fbm[i[ok], j[ok]]
+    both = np.isfinite(g)
+    d = g[both] - f[both]
+    cortex = f[both] > 0.5
+    return {"mad": float(np.abs(d).mean()), "mad_cortex": float(np.abs(d[cortex]).mean()), "bias": float(d.mean()),
+            "max_abs": float(np.abs(d).max()), "n_common": int(both.sum()), "only_ref": int((~both).sum()),
+            "only_other": int(other.mask.sum() - both.sum())}

@@ -210,6 +210,10 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
     crop = img[r0:r1, c0:c1]
     lab_c = lab[r0:r1, c0:c1] == chosen.label
     seed = ndimage.binary_fill_holes(lab_c)
+    tilt = density.shaft_tilt(series, info.get("slice_index", 0), chosen, h_nat, level) if series else None
+    unstretch = None
+    if tilt is not None and tilt["tilt_deg"] >= density.MIN_TILT_DEG:
+        crop, seed, unstretch = density.unstretch(crop, seed, tilt)
     res = density.density_field(crop, seed, h_nat, references, closing_mm, radius_mm)
     m, h, k = res.mask, res.pixel_mm, res.levels["upsampling"]
     rows_m = np.nonzero(m.any(axis=1))[0]
@@ -226,8 +230,11 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
                        "the shaft")
     o, extra = _density_orientation(orientation, patient, side_of_femur, m, h)
 
-    def to_work(rc):      # native pixel (row, col) of the slice -> working pixel of the crop
-        return ((float(rc[0]) - r0 + 0.5) * k - 0.5, (float(rc[1]) - c0 + 0.5) * k - 0.5)
+    def to_work(rc):      # native pixel (row, col) of the slice -> working pixel of the (corrected) crop
+        q = np.array([float(rc[0]) - r0, float(rc[1]) - c0])
+        if unstretch is not None:
+            q = unstretch["centre"] + np.linalg.solve(unstretch["matrix"], q - unstretch["centre"])
+        return ((q[0] + 0.5) * k - 0.5, (q[1] + 0.5) * k - 0.5)
 
     if origin is None or origin == "centroid":
         rr, cc = np.nonzero(m)
@@ -247,11 +254,15 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
     vals[vals < floor] = 0.0
     grid[inside] = vals
     lv = {key: (float(v) if isinstance(v, (float, np.floating)) else v) for key, v in res.levels.items()}
-    frame_origin_native = (r0 + (origin_rc[0] + 0.5) / k - 0.5, c0 + (origin_rc[1] + 0.5) / k - 0.5)
+    q = np.array([(origin_rc[0] + 0.5) / k - 0.5, (origin_rc[1] + 0.5) / k - 0.5])
+    if unstretch is not None:
+        q = unstretch["centre"] + unstretch["matrix"] @ (q - unstretch["centre"])
+    frame_origin_native = (r0 + float(q[0]), c0 + float(q[1]))
     meta = {"source": info["source"], "pixel_um": hum, "pixel_source": info["pixel_source"], "units": units,
             "fbm_method": "density", "fbm_method_reason": info.get("fbm_method_reason", ""),
             "references": lv, "selection": {**how, "side": side_of_femur, "chosen_area_mm2": chosen.area_mm2},
             "axis_ratio": ratio, "marrow_floor_fbm": floor,
+            "shaft_tilt": None if tilt is None else {**tilt, "corrected": unstretch is not None},
             "mask_pixels": int(m.sum()), "mask_area_mm2": float(m.sum() * h * h), "section_width_mm": float(width),
             "nodes_inside": int(inside.sum()), "spacing_mm": spacing_mm, "disk_diameter_mm": disk_diameter_mm,
             "frame": frame_meta(o, frame_origin_native, h_nat, extra)}
@@ -441,12 +452,13 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
 
 
 def load_section(path, spacing_mm: float | None = None, **prepare_kwargs) -> Section:
-    """A Section from a scan image (run through :func:`prepare`) or an fbm grid (.npy/.csv/.nc, or a folder
-    written by ``prepare``)."""
+    """A Section from a scan (run through :func:`prepare`, cached on disk) or an fbm grid (.npy/.csv/.nc, or a
+    folder written by ``prepare``); a folder without ``fbm.npy`` is read as a DICOM series."""
     p = Path(path)
-    if p.is_dir() or p.suffix.lower() in GRID_SUFFIXES:
+    if (p.is_dir() and (p / "fbm.npy").is_file()) or p.suffix.lower() in GRID_SUFFIXES:
         return load_fbm_grid(p, spacing_mm)
-    sec, _ = prepare(p, spacing_mm=0.8 if spacing_mm is None else spacing_mm, **prepare_kwargs)
+    from taichi_bone.scan.cache import cached_prepare
+    sec, _ = cached_prepare(p, spacing_mm=0.8 if spacing_mm is None else spacing_mm, **prepare_kwargs)
     return sec
 
 
@@ -473,10 +485,11 @@ _BUNDLED_CACHE: dict = {}
 
 
 def bundled_section(preset: str = "young", spacing_mm: float = 0.8) -> Section:
-    """The bundled scan prepared on the model grid (cached in memory per process; returns a copy)."""
+    """The bundled scan prepared on the model grid (cached in memory per process and on disk; returns a copy)."""
+    from taichi_bone.scan.cache import cached_prepare
     key = (preset, float(spacing_mm))
     if key not in _BUNDLED_CACHE:
-        sec, _ = prepare(bundled_scan_path(preset), spacing_mm=spacing_mm, threshold="binary")
+        sec, _ = cached_prepare(bundled_scan_path(preset), spacing_mm=spacing_mm, threshold="binary")
         _BUNDLED_CACHE[key] = sec
     s = _BUNDLED_CACHE[key]
     return Section(fbm=s.fbm.copy(), spacing_mm=s.spacing_mm, y0_mm=s.y0_mm, z0_mm=s.z0_mm,
