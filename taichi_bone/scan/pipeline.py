@@ -146,6 +146,17 @@ def _check_spacing(spacing_mm) -> float:
     return spacing_mm
 
 
+def _section_width(m, h, hum, limits, check: str) -> float:
+    """The width (mm) of mask ``m`` at pixel ``h`` mm; BadInput outside the plausible ``limits`` (None: no check)."""
+    rows_m = np.nonzero(m.any(axis=1))[0]
+    cols_m = np.nonzero(m.any(axis=0))[0]
+    width = max(rows_m[-1] - rows_m[0] + 1, cols_m[-1] - cols_m[0] + 1) * h
+    if limits is not None and not (limits[0] <= width <= limits[1]):
+        raise BadInput(f"the section is {width:.1f} mm wide at {hum:g} µm pixels, outside the plausible "
+                       f"{limits[0]:g}–{limits[1]:g} mm for a femoral midshaft; check the {check}")
+    return width
+
+
 def choose_method(fbm_method: str, pixel_um, units: str, binary_image: bool) -> tuple[str, str]:
     """The fbm method to use and why ('auto' reads density for CT in HU and for pixels above 40 µm)."""
     if fbm_method not in ("auto", "field", "nodes", "density"):
@@ -189,8 +200,6 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
     radius_mm = 0.5 * disk_diameter_mm
     if img.dtype == bool:
         img = img.astype(np.float64)
-    if side is None and point is None and info.get("side") is not None:
-        side = info["side"]
     m_given, b_given, _, _ = references.given()
     level = 0.5 * (m_given + b_given) if (m_given is not None and b_given is not None) else \
         density._otsu_level(img, units)
@@ -216,13 +225,7 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
         crop, seed, unstretch = density.unstretch(crop, seed, tilt)
     res = density.density_field(crop, seed, h_nat, references, closing_mm, radius_mm)
     m, h, k = res.mask, res.pixel_mm, res.levels["upsampling"]
-    rows_m = np.nonzero(m.any(axis=1))[0]
-    cols_m = np.nonzero(m.any(axis=0))[0]
-    width = max(rows_m[-1] - rows_m[0] + 1, cols_m[-1] - cols_m[0] + 1) * h
-    if section_width_mm is not None and not (section_width_mm[0] <= width <= section_width_mm[1]):
-        raise BadInput(f"the chosen bone is {width:.1f} mm wide at {hum:g} µm pixels, outside the plausible "
-                       f"{section_width_mm[0]:g}–{section_width_mm[1]:g} mm for a femoral midshaft; check the "
-                       "pixel size (pixel_um) or choose the femur with --side/--point")
+    width = _section_width(m, h, hum, section_width_mm, "pixel size (pixel_um) or choose the femur with --side/--point")
     ratio = density.axis_ratio(m)
     if ratio > density.MAX_AXIS_RATIO:
         raise BadInput(f"the outline is elliptical with axis ratio {ratio:.2f} (a femoral midshaft is below "
@@ -383,13 +386,7 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
     bone &= m
     if not bone.any():
         raise BadInput("no bone inside the sub-periosteal mask; check the threshold and the mask")
-    rows_m = np.nonzero(m.any(axis=1))[0]
-    cols_m = np.nonzero(m.any(axis=0))[0]
-    width = max(rows_m[-1] - rows_m[0] + 1, cols_m[-1] - cols_m[0] + 1) * h
-    if section_width_mm is not None and not (section_width_mm[0] <= width <= section_width_mm[1]):
-        raise BadInput(f"the section is {width:.1f} mm wide at {hum:g} µm pixels, outside the plausible "
-                       f"{section_width_mm[0]:g}–{section_width_mm[1]:g} mm for a femoral midshaft; check the "
-                       "pixel size (pixel_um)")
+    width = _section_width(m, h, hum, section_width_mm, "pixel size (pixel_um)")
 
     # frame
     fmeta = info.get("file_meta", {}) or {}
