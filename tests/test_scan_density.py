@@ -128,3 +128,32 @@ def test_micro_ct_stack_route(tmp_path, binary_young):
     sec, st = prepare(path, slice_index=1, save_stages=False, origin="image_centre", orientation=(0.0, False))
     assert st.pixel_um == pytest.approx(20.0) and sec.meta["fbm_method"] == "field"
     assert grid_difference(binary_young, sec)["mad"] < 0.01
+
+
+@pytest.mark.slow
+def test_binarising_loses_to_density_above_forty_micrometres():
+    """The table behind AUTO_DENSITY_PIXEL_UM (docs/scans.md §7.2, printed with -s): the young grey
+    microradiograph at 20 µm, block-averaged to coarser pixels, binarised (Otsu) or read by density."""
+    from taichi_bone.scan.generator import generate
+    scan = generate("young", pixel_um=20.0)
+    g = scan.grey.astype(np.float64)
+    n = g.shape[0]
+    print("\n| pixel (µm) | binarised: grid MAD | binarised: mean difference | density: grid MAD | "
+          "density: mean difference |")
+    mad = {}
+    for b in (1, 2, 3, 4):
+        m = n - n % b
+        o = (n - m) // 2
+        gb = g[o:o + m, o:o + m].reshape(m // b, b, m // b, b).mean(axis=(1, 3))
+        centre = ((m // b - 1) / 2, (m // b - 1) / 2)
+        row = []
+        for method in ("field", "density"):
+            sec, _ = prepare(gb, pixel_um=20.0 * b, fbm_method=method, origin=centre, orientation=(0.0, False),
+                             save_stages=False, section_width_mm=None)
+            d = grid_difference(scan.section, sec)
+            mad[method, b] = d["mad"]
+            row += [f"{d['mad']:.4f}", f"{d['bias']:+.4f}"]
+        print(f"| {20 * b} | " + " | ".join(row) + " |")
+    assert mad["field", 1] < mad["density", 1]                  # fine pixels: binarise
+    assert mad["density", 3] < mad["field", 3] and mad["density", 4] < mad["field", 4]   # 60, 80 µm: density
+    assert all(mad["field", b] < mad["field", b + 1] for b in (1, 2, 3))

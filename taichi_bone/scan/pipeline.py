@@ -209,13 +209,13 @@ def _prepare_density(img, hum, info, out_dir, spacing_mm, orientation, save_stag
     if skipped:
         how["skipped_elongated_regions_mm2"] = [round(c.area_mm2, 1) for c in skipped]
     side_of_femur = side if side is not None else density.femur_side(chosen, cands, patient)
-    pad = int(np.ceil((radius_mm + 4.0) / h_nat))
     b = chosen.bbox
-    r0, r1 = b[0].start - pad, b[0].stop + pad
-    c0, c1 = b[1].start - pad, b[1].stop + pad
-    if r0 < 0 or c0 < 0 or r1 > img.shape[0] or c1 > img.shape[1]:
-        raise BadInput(f"the chosen bone lies within {radius_mm + 4.0:g} mm of the image border (a cropped "
-                       "section?); give a slice with tissue all around the femur")
+    if b[0].start == 0 or b[1].start == 0 or b[0].stop == img.shape[0] or b[1].stop == img.shape[1]:
+        raise BadInput("the chosen bone touches the image border (a cropped section?); give a slice with tissue "
+                       "all around the femur")
+    pad = int(np.ceil((radius_mm + 4.0) / h_nat))      # room for the soft-tissue ring and the disk, where there is
+    r0, r1 = max(b[0].start - pad, 0), min(b[0].stop + pad, img.shape[0])
+    c0, c1 = max(b[1].start - pad, 0), min(b[1].stop + pad, img.shape[1])
     crop = img[r0:r1, c0:c1]
     lab_c = lab[r0:r1, c0:c1] == chosen.label
     seed = ndimage.binary_fill_holes(lab_c)
