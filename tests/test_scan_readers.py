@@ -78,7 +78,7 @@ def test_dicom_rescale_spacing_and_frames(tmp_path):
     s = readers.read_scan(mf, slice_index=2)
     assert s.n_slices == 3 and s.slice_index == 2
     np.testing.assert_allclose(s.image, hu + 200.0, atol=0.5)
-    with pytest.raises(BadInput, match="holds 3 slices; choose one with --slice"):
+    with pytest.raises(BadInput, match="holds 3 slices; choose one with `taichi-bone prepare --slice`"):
         readers.read_scan(mf)
     with pytest.raises(BadInput, match="out of range"):
         readers.read_scan(mf, slice_index=3)
@@ -115,7 +115,7 @@ def test_tiff_stack_pixel_size_from_imagej_ome_and_tags(tmp_path):
     s = readers.read_scan(ij, slice_index=1)
     assert s.pixel_um == pytest.approx(40.0) and "ImageJ" in s.pixel_source and s.n_slices == 3
     assert np.array_equal(s.image, (g // 2).astype(float))
-    with pytest.raises(BadInput, match="choose one with --slice"):
+    with pytest.raises(BadInput, match="choose one with `taichi-bone prepare --slice`"):
         readers.read_scan(ij)
     ome = tmp_path / "o.ome.tif"
     tifffile.imwrite(ome, stack, ome=True, metadata={"axes": "ZYX", "PhysicalSizeX": 0.04, "PhysicalSizeXUnit": "mm",

@@ -66,7 +66,8 @@ def _pick(n: int, slice_index, what: str) -> int:
     if slice_index is None:
         if n == 1:
             return 0
-        raise BadInput(f"{what} holds {n} slices; choose one with --slice (slice_index) 0..{n - 1}")
+        raise BadInput(f"{what} holds {n} slices; choose one with `taichi-bone prepare --slice` (slice_index) "
+                       f"0..{n - 1}")
     try:
         k = int(slice_index)
     except (TypeError, ValueError):
