@@ -14,14 +14,9 @@ The API: :func:`run`, :func:`calibrate`, :func:`configure` (the layered configur
 :class:`ModelParams` (parameters), :class:`Scenario` with :func:`baseline`, :func:`osteoporosis`,
 :func:`disuse`, :func:`load_scenario`, :class:`Section` with :func:`bundled_section`, :func:`load_section`,
 :func:`prepare`, :func:`generate_scan` (scans), :class:`Simulation` (the staggered loop, for ensembles and
-custom loops), :func:`open_result` (result files). Importing the package never initialises Taichi. The two environment variables below are
-set before anything imports taichi so that it neither contacts its update server nor prints its
-banner.
+custom loops), :func:`open_result` (result files). Importing the package never initialises Taichi and
+leaves the process environment alone; :func:`init` sets it (:func:`taichi_bone.runtime.set_environment`).
 """
-import os as _os
-
-_os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-_os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 
 __version__ = "0.1.0"
 
@@ -53,6 +48,9 @@ __all__ = ["PAPER_CITATION", "__version__", *_API]
 def __getattr__(name):
     if name in _API:
         import importlib
+
+        from . import runtime
+        runtime.set_environment()   # the API is an entry point: no update check, no banner from taichi
         value = getattr(importlib.import_module(f"{__name__}.{_API[name]}"), name)
         globals()[name] = value
         return value
