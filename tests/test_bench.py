@@ -126,6 +126,9 @@ def test_quick_report_contents(quick_report):
     assert e2e["fine"]["ratio"] == e2e["fine"]["wall_s"] / e2e["fine"]["kernel_only_s"]
     st = s["startup"]
     assert {"advance_adaptive", "beam_solve"} <= set(st["frontend_per_kernel"]) and 0 < st["startup_s"]
+    for name in ("advance_adaptive", "beam_solve"):
+        nodes, unrolled = st["ast_nodes_per_kernel"][name]
+        assert 0 < unrolled < nodes
 
 
 @pytest.mark.slow

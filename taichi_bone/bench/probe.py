@@ -35,6 +35,9 @@ class PhaseClock:
         self.phases: dict[str, float] = {}
         self.calls: dict[str, int] = {}
         self.kernels: dict[str, float] = {}
+        self.ast_nodes: dict[str, list[int]] = {}       # kernel: [AST nodes built, of them inside ti.static loops]
+        self._kernel: str | None = None
+        self._static_depth = 0
         self._stack: list[list] = []
         self._main = threading.get_ident()
 
@@ -47,6 +50,8 @@ class PhaseClock:
         def timed(*args, **kwargs):
             if threading.get_ident() != clock._main:
                 return fn(*args, **kwargs)
+            if per_kernel and args:
+                clock._kernel = getattr(getattr(args[0], "func", None), "__qualname__", "?")
             frame = [time.perf_counter(), 0.0]       # start, time of nested phases
             clock._stack.append(frame)
             try:
@@ -60,10 +65,35 @@ class PhaseClock:
                 if clock._stack:
                     clock._stack[-1][1] += total
                 if per_kernel and args:
-                    name = getattr(getattr(args[0], "func", None), "__qualname__", "?")
-                    clock.kernels[name] = clock.kernels.get(name, 0.0) + own
+                    clock.kernels[clock._kernel] = clock.kernels.get(clock._kernel, 0.0) + own
+                    clock._kernel = None
 
         setattr(owner, attr, timed)
+
+
+    def count_ast(self) -> None:
+        """Count the AST nodes Taichi's front end builds per kernel, and those inside ``ti.static`` loops (the
+        unrolled bodies, every iteration): what the front end's time scales with."""
+        from taichi.lang.ast import ast_transformer, ast_transformer_utils
+        clock, build, static_for = self, ast_transformer_utils.Builder.__call__, \
+            ast_transformer.ASTTransformer.build_static_for
+
+        def counted(builder, ctx, node):
+            if clock._kernel is not None:
+                n = clock.ast_nodes.setdefault(clock._kernel, [0, 0])
+                n[0] += 1
+                n[1] += clock._static_depth > 0
+            return build(builder, ctx, node)
+
+        def unrolled(ctx, node, is_grouped):
+            clock._static_depth += 1
+            try:
+                return static_for(ctx, node, is_grouped)
+            finally:
+                clock._static_depth -= 1
+
+        ast_transformer_utils.Builder.__call__ = counted
+        ast_transformer.ASTTransformer.build_static_for = staticmethod(unrolled)
 
 
 def _install(clock: PhaseClock, worker: bool) -> None:
@@ -74,6 +104,7 @@ def _install(clock: PhaseClock, worker: bool) -> None:
     for name in ("bundled_section", "load_section"):
         clock.wrap(scan, name, "section")
     clock.wrap(kernel_impl.Kernel, "materialize", "frontend", per_kernel=True)
+    clock.count_ast()
     if worker:
         return
     from taichi_bone import case, fielddump, results
@@ -154,7 +185,8 @@ def main(argv: list[str]) -> int:
     else:
         from taichi_bone import cli
         rc = cli.main(args)
-    done = {"phases": clock.phases, "calls": clock.calls, "frontend_per_kernel": clock.kernels, "rc": rc,
+    done = {"phases": clock.phases, "calls": clock.calls, "frontend_per_kernel": clock.kernels,
+            "ast_nodes_per_kernel": clock.ast_nodes, "rc": rc,
             "in_process_s": time.perf_counter() - T_START}
     with open(out, "w") as f:
         json.dump(done, f, indent=1)

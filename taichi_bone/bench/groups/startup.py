@@ -35,9 +35,12 @@ def startup(ctx: Context) -> tuple[list, dict]:
                     compile_s=ph.get("frontend", 0.0), run_s=start, metric="start-up", value=start, unit="s",
                     note=note, phases=ph, process_wall_s=p["process_wall_s"], in_process_s=p["in_process_s"])]
     for name, sec in sorted(p["frontend_per_kernel"].items(), key=lambda kv: -kv[1]):
+        nodes, unrolled = p["ast_nodes_per_kernel"].get(name, [0, 0])
         rows.append(ctx.row(f"front end of kernel {name} (warm offline cache)", spacing_mm=spacing, compile_s=sec,
                             run_s=sec, metric="front end + cache load", value=max(sec, 1e-9), unit="s",
-                            note=f"{100 * sec / max(ph.get('frontend', 0.0), 1e-300):.0f} % of the front end",
-                            kernel=name))
+                            note=f"{100 * sec / max(ph.get('frontend', 0.0), 1e-300):.0f} % of the front end; "
+                                 f"{nodes} AST nodes built ({1e6 * sec / max(nodes, 1):.0f} us each), "
+                                 f"{100 * unrolled / max(nodes, 1):.0f} % of them in ti.static loops",
+                            kernel=name, ast_nodes=nodes, ast_nodes_in_static_loops=unrolled))
     return rows, {"startup_s": start, "phases": ph, "process_wall_s": p["process_wall_s"],
-                  "frontend_per_kernel": p["frontend_per_kernel"]}
+                  "frontend_per_kernel": p["frontend_per_kernel"], "ast_nodes_per_kernel": p["ast_nodes_per_kernel"]}
