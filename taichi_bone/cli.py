@@ -163,10 +163,58 @@ def cmd_calibrate(args):
     return 0
 
 
+def _study_file(which: str) -> Path | None:
+    """The study file named on the command line: a path, or a bundled study (assets/studies/NAME.toml)."""
+    from . import assets
+    p = Path(which)
+    if p.is_file():
+        return p
+    bundled = Path(assets.__file__).parent / "studies" / f"{which}.toml"
+    if bundled.is_file():
+        return bundled
+    return None
+
+
+def cmd_run_study_file(args, path: Path):
+    """``taichi-bone study FILE.toml``: a study of many runs on Dask (docs/studies.md)."""
+    from . import study
+    sets = list(args.set or [])
+    for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
+                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            sets.append(f"{key}={json.dumps(v) if isinstance(v, str) else v}")
+    spec = study.load_study(path, sets=sets)
+    out = Path(args.out) if args.out else Path("results") / "study" / spec.name
+    n = len(spec.runs)
+    _say(args, f"study {spec.name}: {n} runs ({spec.design.method}, {len(spec.design.factors)} parameters, "
+               f"{len(spec.scans)} scans, {len(spec.scenarios)} scenarios); writing {out}/")
+    s = study.run_study(spec, out, scheduler=args.scheduler, workers=args.workers,
+                        threads_per_worker=args.threads_per_worker, chunk=args.chunk, resume=args.resume,
+                        overwrite=args.overwrite, progress=not args.quiet, arch=args.arch or spec.base.run.arch,
+                        precision=args.precision or spec.base.run.precision)
+    rate = f", {s['runs_per_s']:.2f} runs/s" if s["runs_per_s"] else ""
+    _say(args, f"{s['finished']}/{s['runs']} runs finished ({s['failed']} failed) in {s['wall_s']:.1f} s{rate}; "
+               f"table {s['files']['table']}" + (f", indices {s['files']['sensitivity']}"
+                                                 if s['files']['sensitivity'] else ""))
+    return 0 if not s["failed"] else 1
+
+
 def cmd_study(args):
     from . import studies
+    if args.which not in ("dt-mech", "stimulus"):
+        path = _study_file(args.which)
+        if path is None:
+            from .errors import BadInput
+            raise BadInput(f"no study file {args.which!r}; give dt-mech, stimulus, a study .toml file or a bundled "
+                           "study name (see docs/studies.md)")
+        return cmd_run_study_file(args, path)
+    for flag in ("scheduler", "workers", "threads_per_worker", "chunk"):
+        if getattr(args, flag) is not None:
+            from .errors import BadInput
+            raise BadInput(f"--{flag.replace('_', '-')} applies to study files, not to the {args.which} study")
     cfg, section = _setup(args)
-    out = Path(args.out)
+    out = Path(args.out or "results/study")
     from .run import progress_bar
     years = args.years or 40.0
     bar, update = progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
@@ -359,11 +407,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["auto", "batched", "sequential"], default="auto",
                    help="root finder: auto (Brent on the CPU, batched ensembles on CUDA), batched or sequential")
 
-    p = add("study", cmd_study, "The paper's studies: dt-mech (Appendix B) or stimulus (none/micro/tissue over "
-                                "40 years of osteoporosis).", (common, cfgp))
-    p.add_argument("which", choices=["dt-mech", "stimulus"])
-    p.add_argument("--out", default="results/study")
+    p = add("study", cmd_study, "Studies: a study file (FILE.toml or a bundled name: grids, SALib sensitivity "
+                                "analyses, cohorts on Dask; docs/studies.md), or the paper's dt-mech (Appendix B) "
+                                "and stimulus (none/micro/tissue over 40 years of osteoporosis) studies.",
+            (common, cfgp))
+    p.add_argument("which", help="FILE.toml | a bundled study (osteoporosis-gsa, cohort) | dt-mech | stimulus")
+    p.add_argument("--out", default=None, help="result folder (default results/study[/NAME])")
     p.add_argument("--years", type=float, default=None)
+    g = p.add_argument_group("study files")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler (tcp://host:8786) instead of a LocalCluster on this machine")
+    g.add_argument("--workers", type=int, default=None,
+                   help="LocalCluster worker processes (default: cores / threads per worker; 0: in this process)")
+    g.add_argument("--threads-per-worker", type=int, default=None, help="Taichi CPU threads per worker (default 1)")
+    g.add_argument("--chunk", type=int, default=None, help="ensemble members per task (default: the file's, 32)")
+    g.add_argument("--resume", action="store_true", help="continue the study in --out (finished chunks kept)")
+    g.add_argument("--overwrite", action="store_true", help="replace the study in --out")
 
     p = add("tables", cmd_tables, "Tabulate micromechanics and the cells' steady state over fbm (tables.csv + plot).")
     p.add_argument("--out", required=True)

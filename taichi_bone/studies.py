@@ -6,7 +6,8 @@
 * :func:`stimulus_comparison`: osteoporosis without feedback, with the micro (bone-matrix) SED and
   with the tissue SED (Figs. 6-8).
 * :func:`site_analysis`: where the bone is lost: cortical thirds by depth and distance to the
-  neutral axis, used for the paper's site-specificity statements.
+  neutral axis, used for the paper's site-specificity statements (defined with the study outputs,
+  :mod:`taichi_bone.study.outputs`, and importable from here).
 """
 from __future__ import annotations
 
@@ -14,12 +15,14 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import ndimage
 
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import YEAR, Scenario, osteoporosis
 from .section import Section
 from .simulation import RunRecord, Simulation
+from .study.outputs import cortical_depth, site_analysis
+
+__all__ = ["cortical_depth", "dt_mech_study", "nearest_node", "site_analysis", "stimulus_comparison"]
 
 
 def nearest_node(section: Section, y_mm: float, z_mm: float, relative_to_nc: tuple[float, float] = (0.0, 0.0)) -> int:
@@ -64,45 +67,3 @@ def stimulus_comparison(section: Section, params: ModelParams, kinds: Sequence[s
     sim = Simulation(section, members, osteoporosis(years), labels=list(kinds), fbm_cap=fbm_cap)
     rec = sim.run(keep_fields=keep_fields, progress=progress)
     return rec, sim
-
-
-def cortical_depth(section: Section, fbm0_nodes: np.ndarray, cortex_threshold: float = 0.5) -> np.ndarray:
-    """Normalised depth s in the cortex per node: 0 at the periosteum, 1 at the endosteum (NaN off the cortex).
-
-    The cortex is the set of section nodes with initial fbm >= ``cortex_threshold`` and the medulla the
-    connected low-fbm region; distances come from Euclidean distance transforms on the node grid
-    (the grid analogue of SCAN_RECIPE §2).
-    """
-    grid = section.scatter(fbm0_nodes)
-    inside = np.isfinite(grid)
-    cortex = inside & (grid >= cortex_threshold)
-    d_p = ndimage.distance_transform_edt(inside)               # to the outside of the section
-    d_e = ndimage.distance_transform_edt(~(inside & ~cortex))  # to the marrow / pores
-    s = np.where(cortex, d_p / np.maximum(d_p + d_e, 1e-12), np.nan)
-    return s[inside]
-
-
-def site_analysis(section: Section, fbm0: np.ndarray, fbm_t: np.ndarray, z_nc_mm: float | None = None,
-                  neutral_band_mm: float = 3.0, far_mm: float = 8.0) -> dict:
-    """Loss of fbm (fbm0 - fbm_t, per node) by cortical third and by distance to the neutral axis.
-
-    With the bending moment along y (AP) the neutral axis is the line z = z_NC, so the distance to it is
-    |z - z_NC|.
-    """
-    s = cortical_depth(section, fbm0)
-    _, _, z = section.nodes()
-    if z_nc_mm is None:
-        z_nc_mm = float(np.average(z, weights=fbm0))
-    loss = fbm0 - fbm_t
-    cort = np.isfinite(s)
-    thirds = [cort & (s >= a) & (s < b) for a, b in ((0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.0 + 1e-9))]
-    dist = np.abs(z - z_nc_mm)
-    near = cort & (dist <= neutral_band_mm)
-    far = cort & (dist >= far_mm)
-    return {"loss_periosteal_third": float(loss[thirds[0]].mean()),
-            "loss_middle_third": float(loss[thirds[1]].mean()),
-            "loss_endosteal_third": float(loss[thirds[2]].mean()),
-            "fbm_periosteal_third": float(fbm_t[thirds[0]].mean()),
-            "loss_near_neutral_axis": float(loss[near].mean()),
-            "loss_far_from_neutral_axis": float(loss[far].mean()),
-            "n_cortex": int(cort.sum()), "n_near": int(near.sum()), "n_far": int(far.sum())}

@@ -1,0 +1,115 @@
+"""Sensitivity indices of a SALib design: ``sensitivity.csv`` with confidence intervals, and its figure.
+
+* Saltelli/Sobol' designs: first-order ``S1`` and total ``ST`` indices (SALib ``sobol.analyze``) with their
+  bootstrap confidence intervals; the figure is a tornado of S1 and ST per output.
+* Morris designs: ``mu_star`` (with its confidence interval), ``mu`` and ``sigma`` (SALib ``morris.analyze``);
+  the figure plots sigma against mu* per output.
+* Latin hypercube designs: no indices (SALib has no estimator for a plain LHS); the run table is the result.
+
+An output with failed runs (missing values) gets no indices; the CSV says so in its ``note`` column.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .design import Design
+
+CONF_LEVEL = 0.95
+RESAMPLES = 200
+
+
+def indices(design: Design, X: np.ndarray, Y: np.ndarray) -> list[dict]:
+    """SALib indices of one output ``Y`` (runs,) over the design's sample ``X`` (runs, D): one dict per factor.
+
+    Returns:
+        Saltelli: ``S1, S1_conf, ST, ST_conf``; Morris: ``mu_star, mu_star_conf, mu, sigma``; [] for LHS.
+    """
+    pr = design.problem()
+    if design.method in ("saltelli", "sobol"):
+        from SALib.analyze import sobol
+        r = sobol.analyze(pr, Y, calc_second_order=design.second_order, num_resamples=RESAMPLES,
+                          conf_level=CONF_LEVEL, seed=design.seed)
+        keys = ("S1", "S1_conf", "ST", "ST_conf")
+    elif design.method == "morris":
+        from SALib.analyze import morris
+        r = morris.analyze(pr, X, Y, num_resamples=RESAMPLES, conf_level=CONF_LEVEL, num_levels=design.num_levels,
+                           seed=design.seed)
+        keys = ("mu_star", "mu_star_conf", "mu", "sigma")
+    else:
+        return []
+    return [{"parameter": name, **{k: float(r[k][i]) for k in keys}} for i, name in enumerate(design.names)]
+
+
+def sensitivity_table(design: Design, X: np.ndarray, outputs: dict) -> list[dict]:
+    """Indices for every output in ``outputs`` ``{name: (runs,) values}`` (rows of ``sensitivity.csv``)."""
+    rows = []
+    for name, Y in outputs.items():
+        Y = np.asarray(Y, dtype=float)
+        if not np.isfinite(Y).all():
+            rows.append({"output": name, "parameter": "", "note": f"{int((~np.isfinite(Y)).sum())} runs failed or "
+                                                                  "missing; no indices (rerun with --resume)"})
+            continue
+        if np.ptp(Y) == 0.0:
+            rows.append({"output": name, "parameter": "", "note": "constant over the design; no indices"})
+            continue
+        for r in indices(design, X, Y):
+            rows.append({"output": name, **r, "note": ""})
+    return rows
+
+
+def write_csv(path, rows: list[dict]) -> Path:
+    """Write the sensitivity rows as CSV (columns: output, parameter, the indices, note)."""
+    from .store import write_text
+    cols = ["output", "parameter"]
+    for r in rows:
+        cols += [k for k in r if k not in cols and k != "note"]
+    cols.append("note")
+    lines = [",".join(cols)]
+    for r in rows:
+        lines.append(",".join(repr(r[c]) if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols))
+    return write_text(Path(path), "\n".join(lines) + "\n")
+
+
+def figure(path, design: Design, rows: list[dict], outputs: list[str] | None = None, title: str = "") -> Path | None:
+    """The figure of ``rows``: S1/ST tornado (Saltelli) or sigma vs mu* (Morris), one panel per output."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    good = [r for r in rows if r.get("parameter")]
+    names = outputs or list(dict.fromkeys(r["output"] for r in good))
+    names = [n for n in names if any(r["output"] == n for r in good)]
+    if not names:
+        return None
+    ncol = min(3, len(names))
+    nrow = -(-len(names) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 0.35 * len(design.names) * nrow + 1.2 * nrow),
+                             squeeze=False)
+    for ax, out in zip(axes.flat, names):
+        rs = [r for r in good if r["output"] == out]
+        if "ST" in rs[0]:
+            rs.sort(key=lambda r: r["ST"])
+            y = np.arange(len(rs))
+            ax.barh(y + 0.2, [r["ST"] for r in rs], 0.4, xerr=[r["ST_conf"] for r in rs], label="ST", color="C1")
+            ax.barh(y - 0.2, [r["S1"] for r in rs], 0.4, xerr=[r["S1_conf"] for r in rs], label="S1", color="C0")
+            ax.set_yticks(y, [r["parameter"] for r in rs], fontsize=7)
+            ax.axvline(0, color="k", lw=0.5)
+            ax.set_xlabel("Sobol' index")
+        else:
+            ax.errorbar([r["mu_star"] for r in rs], [r["sigma"] for r in rs], xerr=[r["mu_star_conf"] for r in rs],
+                        fmt="o", ms=4)
+            for r in rs:
+                ax.annotate(r["parameter"], (r["mu_star"], r["sigma"]), fontsize=6)
+            ax.set_xlabel("mu*")
+            ax.set_ylabel("sigma")
+        ax.set_title(out, fontsize=9)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7) if "ST" in good[0] else None
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,273 @@
+"""What a study records per run: one registry of named outputs, each a function of one finished run.
+
+The site measures are those the paper's claims are about [P §3.2-§3.3, Figs. 6-8]: loss by cortical third
+(periosteal, middle, endosteal), by envelope (endosteal, intracortical, periosteal), near vs far from the
+neutral axis, and the cortical thickness and porosity. They are computed on the model grid from the initial
+fbm and the fbm at the output times (docs/studies.md §Outputs gives every column).
+
+A new output is one entry in :data:`OUTPUTS`: a function ``(RunView) -> {column: float}``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import BadInput
+from ..section import Section
+
+#: initial fbm at and above which a node belongs to the cortex (the same threshold for every site measure)
+CORTEX_THRESHOLD = 0.5
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The initial geometry of a section that the site measures share (computed once per section).
+
+    Attributes:
+        s: (n,) normalised cortical depth, 0 at the periosteum and 1 at the endosteum (NaN off the cortex).
+        cortex: (n,) bool, initial fbm >= ``CORTEX_THRESHOLD``.
+        envelope: (n,) int8 code: 0 endosteal (marrow cavity and the cortex within ``band_mm`` of it), 1
+            intracortical (the rest of the cortex and its pores), 2 periosteal (cortex within ``band_mm`` of
+            the periosteum, unless endosteal).
+        y_mm, z_mm: (n,) node coordinates (mm).
+        area_mm2: area of one node (mm²).
+        spacing_mm: grid spacing (mm).
+    """
+
+    s: np.ndarray
+    cortex: np.ndarray
+    envelope: np.ndarray
+    y_mm: np.ndarray
+    z_mm: np.ndarray
+    area_mm2: float
+    spacing_mm: float
+
+
+def _distances(section: Section, fbm_nodes: np.ndarray, threshold: float):
+    """Grid masks and Euclidean distances (in nodes) of the cortex ``fbm >= threshold``: (inside, cortex,
+    distance to the outside, distance to the non-cortex inside)."""
+    grid = section.scatter(fbm_nodes)
+    inside = np.isfinite(grid)
+    cortex = inside & (grid >= threshold)
+    d_p = ndimage.distance_transform_edt(inside)               # to the outside of the section
+    d_e = ndimage.distance_transform_edt(~(inside & ~cortex))  # to the marrow / pores
+    return inside, cortex, d_p, d_e
+
+
+def cortical_depth(section: Section, fbm0_nodes: np.ndarray, cortex_threshold: float = CORTEX_THRESHOLD) -> np.ndarray:
+    """Normalised depth s in the cortex per node: 0 at the periosteum, 1 at the endosteum (NaN off the cortex).
+
+    The cortex is the set of section nodes with initial fbm >= ``cortex_threshold`` and the medulla the
+    connected low-fbm region; distances come from Euclidean distance transforms on the node grid
+    (the grid analogue of docs/scans.md §2).
+
+    Args:
+        section: the section (its mask and spacing).
+        fbm0_nodes: (n,) initial fbm of the section's nodes.
+        cortex_threshold: fbm at and above which a node is cortex.
+
+    Returns:
+        (n,) float64 depth in [0, 1], NaN off the cortex.
+    """
+    inside, cortex, d_p, d_e = _distances(section, fbm0_nodes, cortex_threshold)
+    s = np.where(cortex, d_p / np.maximum(d_p + d_e, 1e-12), np.nan)
+    return s[inside]
+
+
+def geometry(section: Section, fbm0_nodes: np.ndarray, band_mm: float = 1.6) -> Geometry:
+    """The :class:`Geometry` of ``section`` with initial fbm ``fbm0_nodes`` (n,); envelopes ``band_mm`` wide."""
+    inside, cortex, d_p, _ = _distances(section, fbm0_nodes, CORTEX_THRESHOLD)
+    low = inside & ~cortex
+    labels, n_lab = ndimage.label(low)
+    marrow = np.zeros_like(low)
+    if n_lab:   # the marrow cavity: the largest connected low-fbm region (the others are intracortical pores)
+        sizes = ndimage.sum_labels(low, labels, index=np.arange(1, n_lab + 1))
+        marrow = labels == 1 + int(np.argmax(sizes))
+    d_marrow = ndimage.distance_transform_edt(~marrow) * section.spacing_mm
+    band = max(band_mm, section.spacing_mm)
+    env = np.ones(section.shape, dtype=np.int8)
+    env[cortex & (d_p * section.spacing_mm <= band)] = 2
+    env[marrow | (cortex & (d_marrow <= band))] = 0
+    _, y, z = section.nodes()
+    return Geometry(s=cortical_depth(section, fbm0_nodes), cortex=cortex[inside], envelope=env[inside], y_mm=y,
+                    z_mm=z, area_mm2=section.area_element_mm2, spacing_mm=section.spacing_mm)
+
+
+def _axis_distance(y, z, y_nc_mm: float, z_nc_mm: float, bending_angle_deg: float) -> np.ndarray:
+    """Distance (mm) to the neutral axis: the line through the normal-force centre along the bending moment
+    m̂ (angle from +y towards +z; 0: the line z = z_NC)."""
+    a = np.radians(bending_angle_deg)
+    return np.abs(-(y - y_nc_mm) * np.sin(a) + (z - z_nc_mm) * np.cos(a))
+
+
+def site_analysis(section: Section, fbm0: np.ndarray, fbm_t: np.ndarray, z_nc_mm: float | None = None,
+                  neutral_band_mm: float = 3.0, far_mm: float = 8.0, y_nc_mm: float | None = None,
+                  bending_angle_deg: float = 0.0) -> dict:
+    """Loss of fbm (fbm0 - fbm_t, per node) by cortical third and by distance to the neutral axis.
+
+    With the bending moment along y (AP) the neutral axis is the line z = z_NC, so the distance to it is
+    |z - z_NC|; another moment direction turns the line with it.
+
+    Args:
+        section: the section.
+        fbm0: (n,) initial fbm; fbm_t: (n,) fbm at the time analysed.
+        z_nc_mm, y_nc_mm: the normal-force centre (mm); default: the fbm-weighted centroid.
+        neutral_band_mm: "near" is within this distance of the neutral axis (mm).
+        far_mm: "far" is at least this distance from it (mm).
+        bending_angle_deg: direction of the bending moment from +y towards +z (deg).
+
+    Returns:
+        Mean fbm loss per third and near/far, the periosteal third's fbm, and the node counts.
+    """
+    s = cortical_depth(section, fbm0)
+    _, y, z = section.nodes()
+    if z_nc_mm is None:
+        z_nc_mm = float(np.average(z, weights=fbm0))
+    if y_nc_mm is None:
+        y_nc_mm = float(np.average(y, weights=fbm0))
+    loss = fbm0 - fbm_t
+    cort = np.isfinite(s)
+    thirds = [cort & (s >= a) & (s < b) for a, b in ((0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.0 + 1e-9))]
+    dist = _axis_distance(y, z, y_nc_mm, z_nc_mm, bending_angle_deg)
+    near = cort & (dist <= neutral_band_mm)
+    far = cort & (dist >= far_mm)
+    return {"loss_periosteal_third": float(loss[thirds[0]].mean()),
+            "loss_middle_third": float(loss[thirds[1]].mean()),
+            "loss_endosteal_third": float(loss[thirds[2]].mean()),
+            "fbm_periosteal_third": float(fbm_t[thirds[0]].mean()),
+            "loss_near_neutral_axis": float(loss[near].mean()),
+            "loss_far_from_neutral_axis": float(loss[far].mean()),
+            "n_cortex": int(cort.sum()), "n_near": int(near.sum()), "n_far": int(far.sum())}
+
+
+def cortical_thickness_porosity(section: Section, geo: Geometry, fbm_nodes: np.ndarray) -> tuple[float, float]:
+    """(Ct.Th in mm, Ct.Po) of one fbm field (n,) on the model grid.
+
+    Ct.Th is the mean over the nodes of the thresholded cortex (fbm >= 0.5 now) of the local wall thickness
+    ``d_p + d_e - 1`` nodes (distances to the outside and to the nearest non-cortex node; a one-node wall is one
+    node thick). Ct.Po is ``1 - mean fbm`` over the initial cortex, so the same region is compared over time.
+    """
+    inside, cortex, d_p, d_e = _distances(section, fbm_nodes, CORTEX_THRESHOLD)
+    if not cortex.any():
+        return 0.0, float(1.0 - fbm_nodes[geo.cortex].mean())
+    thick = float(((d_p + d_e - 1.0)[cortex]).mean() * section.spacing_mm)
+    return thick, float(1.0 - fbm_nodes[geo.cortex].mean())
+
+
+@dataclass(frozen=True)
+class RunView:
+    """One finished run as the outputs see it.
+
+    Attributes:
+        section: the section simulated; geo: its :class:`Geometry`.
+        fbm0: (n,) initial fbm (after any cap).
+        fbm_at: ``{time_day: (n,) fbm}`` at the study's output times and at the end.
+        times_day: (T,) every snapshot time; area_mm2: (T,) total bone area at those times.
+        end_day: the scenario's duration (days).
+        times_years: the output times asked for (years).
+        y_nc_mm, z_nc_mm: the normal-force centre of the reference (t = 0) mechanics (mm).
+        bending_angle_deg: direction of the bending moment.
+    """
+
+    section: Section
+    geo: Geometry
+    fbm0: np.ndarray
+    fbm_at: dict
+    times_day: np.ndarray
+    area_mm2: np.ndarray
+    end_day: float
+    times_years: tuple
+    y_nc_mm: float
+    z_nc_mm: float
+    bending_angle_deg: float
+
+    def area_change(self, t_day: float) -> float:
+        """Relative total bone area change ``A(t)/A(0) - 1`` at a snapshot time."""
+        i = int(np.argmin(np.abs(self.times_day - t_day)))
+        return float(self.area_mm2[i] / self.area_mm2[0] - 1.0)
+
+    @property
+    def fbm_end(self) -> np.ndarray:
+        return self.fbm_at[self.end_day]
+
+
+def _label(t_years: float) -> str:
+    return f"{t_years:g}y".replace(".", "p")
+
+
+def _area_change(v: RunView) -> dict:
+    out = {f"area_change_{_label(t)}": v.area_change(t * 365.0) for t in v.times_years}
+    out["area_change_end"] = v.area_change(v.end_day)
+    return out
+
+
+def _thirds(v: RunView) -> dict:
+    r = site_analysis(v.section, v.fbm0, v.fbm_end, z_nc_mm=v.z_nc_mm, y_nc_mm=v.y_nc_mm,
+                      bending_angle_deg=v.bending_angle_deg)
+    return {k: r[k] for k in ("loss_periosteal_third", "loss_middle_third", "loss_endosteal_third")}
+
+
+def _neutral_axis(v: RunView) -> dict:
+    r = site_analysis(v.section, v.fbm0, v.fbm_end, z_nc_mm=v.z_nc_mm, y_nc_mm=v.y_nc_mm,
+                      bending_angle_deg=v.bending_angle_deg)
+    return {k: r[k] for k in ("loss_near_neutral_axis", "loss_far_from_neutral_axis")}
+
+
+def _envelopes(v: RunView) -> dict:
+    lost = (v.fbm0 - v.fbm_end) * v.geo.area_mm2
+    return {f"lost_{name}_mm2": float(lost[v.geo.envelope == code].sum())
+            for code, name in enumerate(("endosteal", "intracortical", "periosteal"))}
+
+
+def _cortex(v: RunView) -> dict:
+    th0, po0 = cortical_thickness_porosity(v.section, v.geo, v.fbm0)
+    th, po = cortical_thickness_porosity(v.section, v.geo, v.fbm_end)
+    return {"cortical_thickness0_mm": th0, "cortical_thickness_mm": th,
+            "cortical_porosity0": po0, "cortical_porosity": po}
+
+
+@dataclass(frozen=True)
+class Output:
+    """One registered output: what it means and the function that computes its columns."""
+
+    doc: str
+    compute: Callable[[RunView], dict]
+
+
+#: The registry of per-run outputs (``[study] outputs = [...]`` names entries of it).
+OUTPUTS: dict[str, Output] = {
+    "area_change": Output("relative total bone area change A(t)/A(0) - 1 at each study time and at the end "
+                          "[P §2.7, Fig. 6]", _area_change),
+    "thirds": Output("mean fbm loss at the end in the periosteal, middle and endosteal third of the cortical depth "
+                     "[P §3.2, Fig. 7]", _thirds),
+    "envelopes": Output("bone area lost (mm²) at the endosteal envelope (marrow and cortex within 1.6 mm of it), "
+                        "intracortically and at the periosteal envelope", _envelopes),
+    "neutral_axis": Output("mean fbm loss in the cortex within 3 mm of the neutral axis and at least 8 mm from it "
+                           "[P §3.3, Fig. 8]", _neutral_axis),
+    "cortex": Output("cortical thickness (mm) and porosity at t = 0 and at the end", _cortex),
+}
+
+
+def check_outputs(names) -> tuple[str, ...]:
+    """Validate ``[study] outputs`` names against :data:`OUTPUTS` (BadInput with the closest name)."""
+    import difflib
+    names = tuple(names)
+    for n in names:
+        if n not in OUTPUTS:
+            near = difflib.get_close_matches(str(n), OUTPUTS, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"choose from {', '.join(OUTPUTS)}."
+            raise BadInput(f"unknown study output {n!r}; {hint}")
+    if not names:
+        raise BadInput(f"[study] outputs is empty; name at least one of {', '.join(OUTPUTS)}")
+    return names
+
+
+def compute(names, view: RunView) -> dict:
+    """The columns of every output in ``names`` for one run (in registry order of ``names``)."""
+    row: dict = {}
+    for n in names:
+        row.update(OUTPUTS[n].compute(view))
+    return row

@@ -1,0 +1,226 @@
+"""A study's result folder: one file per finished chunk (atomic rename), and the tables assembled from them.
+
+Layout of ``DIR``:
+
+* ``study.json``: the fingerprint of the inputs (compared on ``--resume``) and the run count; its presence
+  marks the folder as holding a study (``taichi_bone.outdir.claim``);
+* ``study.toml`` (the study file as given), ``base_config.toml`` (the resolved base case),
+  ``samples.csv`` (the design's sample matrix, one row per design row) and ``problem.json`` (the SALib problem);
+* ``chunks/*.json``: one per finished task, written to a temporary name and renamed, so a file is either
+  complete or absent; a run that failed is recorded there with its error;
+* ``runs.csv`` and ``runs.nc`` (xarray): one row per run, rebuilt from the chunks; ``failures.csv``;
+  ``fields.nc`` when runs asked for fields; ``sensitivity.csv`` and figures (:mod:`.analyze`);
+  ``summary.json`` (timings).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..outdir import write_error
+
+MARKER = "study.json"
+CHUNK_DIR = "chunks"
+#: everything a study writes besides the marker (removed with it on --overwrite)
+PRODUCTS = (CHUNK_DIR, "study.toml", "base_config.toml", "samples.csv", "problem.json", "runs.csv", "runs.nc",
+            "failures.csv", "fields.nc", "sensitivity.csv", "sensitivity.png", "summary.json")
+
+
+def _atomic_write(path: Path, data: bytes) -> Path:
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise write_error(path, e, "study results") from None
+    return path
+
+
+def write_text(path: Path, text: str) -> Path:
+    """Write a text file atomically (a reader sees the old file or the new one, never half of it)."""
+    return _atomic_write(Path(path), text.encode("utf-8"))
+
+
+def write_chunk(out: Path, result: dict) -> Path:
+    """Write one finished chunk: its fields (``.npz``, when any) and then its ``.json``, each atomically.
+
+    Args:
+        out: the study folder.
+        result: what :func:`taichi_bone.study.execute.run_chunk` returned (``key``, ``run_ids``, ``rows``,
+            ``errors``, ``fields``, timings).
+    """
+    d = Path(out) / CHUNK_DIR
+    d.mkdir(exist_ok=True)
+    fields = result.get("fields") or {}
+    if fields:
+        import io
+        buf = io.BytesIO()
+        np.savez(buf, times_day=np.asarray(result["field_times_day"]),
+                 **{f"run{rid}": np.asarray(a) for rid, a in fields.items()})
+        _atomic_write(d / f"{result['key']}-fields.npz", buf.getvalue())
+    body = {k: v for k, v in result.items() if k not in ("fields", "field_times_day")}
+    body["rows"] = {str(k): v for k, v in body["rows"].items()}
+    body["errors"] = {str(k): v for k, v in body["errors"].items()}
+    return _atomic_write(d / f"{result['key']}.json", json.dumps(body).encode("utf-8"))
+
+
+def read_chunks(out: Path) -> tuple[dict, dict, list]:
+    """Everything finished so far: ``(rows {run_id: row}, errors {run_id: message}, chunk bodies)``.
+
+    A run that succeeded in any chunk counts as done (a failed run rerun by ``--resume`` and then finished
+    loses its error); files that cannot be parsed are ignored, so their runs are run again.
+    """
+    rows: dict = {}
+    errors: dict = {}
+    bodies = []
+    d = Path(out) / CHUNK_DIR
+    for p in sorted(d.glob("*.json")) if d.is_dir() else []:
+        try:
+            body = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        bodies.append(body)
+        for k, v in body["rows"].items():
+            rows[int(k)] = v
+        for k, v in body["errors"].items():
+            errors[int(k)] = v
+    errors = {k: v for k, v in errors.items() if k not in rows}
+    return rows, errors, bodies
+
+
+def samples_csv(study) -> str:
+    """The design's sample matrix as CSV (SALib's layout: a ``levels`` factor as its index u in [0, L))."""
+    names = study.design.names
+    lines = [",".join(["row", *names])]
+    for i, x in enumerate(study.X):
+        lines.append(",".join([str(i), *(repr(float(v)) for v in x)]))
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def table(study, rows: dict, errors: dict) -> tuple[list[str], list[dict]]:
+    """The run table: ``(columns, records)`` in run-id order (failed runs: outputs empty, error set)."""
+    out_cols: list[str] = []
+    for rid in sorted(rows):
+        for c in rows[rid]:
+            if c not in out_cols:
+                out_cols.append(c)
+    cols = ["run", "scan", "scenario", "row", *study.design.names, *out_cols, "error"]
+    recs = []
+    for r in study.runs:
+        rec = {"run": r.run_id, "scan": study.scans[r.scan].label, "scenario": study.scenarios[r.scenario].name,
+               "row": r.row, **r.values}
+        rec.update(rows.get(r.run_id, {}))
+        rec["error"] = errors.get(r.run_id, "" if r.run_id in rows else "not run")
+        recs.append(rec)
+    return cols, recs
+
+
+def write_tables(out: Path, study, rows: dict, errors: dict) -> tuple[Path, Path]:
+    """Write ``runs.csv``, ``runs.nc`` and ``failures.csv`` from the finished chunks; returns the two tables."""
+    out = Path(out)
+    cols, recs = table(study, rows, errors)
+    lines = [",".join(cols)]
+    for rec in recs:
+        lines.append(",".join(_csv_cell(_fmt(rec.get(c, ""))) for c in cols))
+    csv_path = write_text(out / "runs.csv", "\n".join(lines) + "\n")
+    fail = ["run,scan,scenario,error"] + [f"{rec['run']},{_csv_cell(rec['scan'])},{_csv_cell(rec['scenario'])},"
+                                          f"{_csv_cell(rec['error'])}" for rec in recs if rec["error"]]
+    write_text(out / "failures.csv", "\n".join(fail) + "\n")
+    nc_path = _write_netcdf(out / "runs.nc", study, cols, recs)
+    return csv_path, nc_path
+
+
+def _csv_cell(s: str) -> str:
+    if any(c in s for c in ',"\n'):
+        return '"' + s.replace('"', '""') + '"'
+    return s
+
+
+def _write_netcdf(path: Path, study, cols: list[str], recs: list[dict]) -> Path:
+    import xarray as xr
+    data = {}
+    for c in cols:
+        if c == "run":
+            continue
+        vals = [rec.get(c) for rec in recs]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) or v is None for v in vals) and \
+                any(v is not None for v in vals):
+            data[c] = ("run", np.array([np.nan if v is None else float(v) for v in vals]))
+        else:
+            data[c] = ("run", np.array(["" if v is None else str(v) for v in vals], dtype=object))
+    ds = xr.Dataset(data, coords={"run": [rec["run"] for rec in recs]},
+                    attrs={"title": f"taichi-bone study {study.name}", "design": study.design.method,
+                           "study_toml": study.text})
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    try:
+        ds.to_netcdf(tmp)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise write_error(path, e, "the run table") from None
+    return path
+
+
+def write_fields(out: Path, study, bodies: list) -> Path | None:
+    """Gather the fbm fields of the runs that asked for them into ``fields.nc`` (dims run, time, y, z)."""
+    if not study.fields:
+        return None
+    import xarray as xr
+    d = Path(out) / CHUNK_DIR
+    per_run, times = {}, {}
+    for body in bodies:
+        p = d / f"{body['key']}-fields.npz"
+        if not p.exists():
+            continue
+        with np.load(p) as z:
+            for name in z.files:
+                if name.startswith("run"):
+                    per_run[int(name[3:])] = z[name]
+                    times[int(name[3:])] = z["times_day"]
+    if not per_run:
+        return None
+    arrays = []
+    for rid in sorted(per_run):
+        run = study.runs[rid]
+        sec = study.scans[run.scan].section
+        grid = np.stack([sec.scatter(f) for f in per_run[rid]])
+        # sections and scenarios differ in shape and output times: dimensions per scan and per scenario
+        t, y, z = f"time_scenario{run.scenario}", f"y_scan{run.scan}", f"z_scan{run.scan}"
+        arrays.append(xr.DataArray(grid, dims=(t, y, z), coords={t: times[rid]}, name=f"fbm_run{rid}",
+                                   attrs={"scan": study.scans[run.scan].label,
+                                          "scenario": study.scenarios[run.scenario].name}))
+    ds = xr.merge([a.to_dataset() for a in arrays], compat="override", join="outer")
+    path = Path(out) / "fields.nc"
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    ds.to_netcdf(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_table(path) -> list[dict]:
+    """Read ``runs.csv`` back (numbers as float, the rest as strings)."""
+    with open(path, newline="") as fh:
+        recs = []
+        for rec in csv.DictReader(fh):
+            out = {}
+            for k, v in rec.items():
+                try:
+                    out[k] = float(v)
+                except ValueError:
+                    out[k] = v
+            recs.append(out)
+    return recs
