@@ -215,7 +215,7 @@ def connect(scheduler: str | None, workers: int, threads_per_worker: int):
             raise BadInput(f"Dask worker {threaded[0]} runs several threads; Taichi is not thread-safe, so start "
                            "the workers with --nthreads 1 (and --nworkers N for N processes)")
         return client, None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
