@@ -138,7 +138,7 @@ def run_chunk(chunk: Chunk) -> dict:
 
     A chunk that raises is rerun member by member, so only the failing runs are recorded with their error.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     _ensure_runtime(*chunk.runtime)
     K = len(chunk.run_ids)
     try:
@@ -160,7 +160,8 @@ def run_chunk(chunk: Chunk) -> dict:
                 times = times_i or times
                 sim_s += s
     return {"key": chunk.key, "run_ids": list(chunk.run_ids), "rows": rows, "errors": errors, "fields": fields,
-            "field_times_day": times, "sim_s": sim_s, "task_s": time.perf_counter() - t0, "pid": os.getpid()}
+            "field_times_day": times, "sim_s": sim_s, "task_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0, "pid": os.getpid()}
 
 
 # ---------------------------------------------------------------------------------------------- the cluster
@@ -237,7 +238,7 @@ def execute(chunks: list[Chunk], on_result, client=None) -> None:
             exc = fut.exception()
             on_result({"key": c.key, "run_ids": list(c.run_ids), "rows": {},
                        "errors": {r: f"{type(exc).__name__}: {exc}" for r in c.run_ids}, "fields": {},
-                       "field_times_day": [], "sim_s": 0.0, "task_s": 0.0, "pid": None})
+                       "field_times_day": [], "sim_s": 0.0, "task_s": 0.0, "cpu_s": 0.0, "pid": None})
         else:
             on_result(fut.result())
         fut.release()

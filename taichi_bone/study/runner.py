@@ -92,13 +92,14 @@ def _run(study: Study, claim, K: int, client, runtime: tuple, progress: bool) ->
     todo = [r for r in study.runs if r.run_id not in rows]
     chunks = execute.make_chunks(study, todo, K, runtime)
     bar = _progress(len(study.runs), len(study.runs) - len(todo), progress)
-    timing = {"sim_s": 0.0, "task_s": 0.0, "chunks": 0, "runs": 0}
+    timing = {"sim_s": 0.0, "task_s": 0.0, "cpu_s": 0.0, "chunks": 0, "runs": 0}
     t0 = time.perf_counter()
 
     def on_result(res):
         store.write_chunk(out, res)
         timing["sim_s"] += res["sim_s"]
         timing["task_s"] += res["task_s"]
+        timing["cpu_s"] += res.get("cpu_s", 0.0)
         timing["chunks"] += 1
         timing["runs"] += len(res["run_ids"])
         if bar is not None:
@@ -121,7 +122,7 @@ def _run(study: Study, claim, K: int, client, runtime: tuple, progress: bool) ->
                "ran_now": timing["runs"], "chunks_now": timing["chunks"], "chunk_members": K,
                "workers": n_workers, "threads_per_worker": runtime[2], "wall_s": wall,
                "runs_per_s": timing["runs"] / wall if wall > 0 and timing["runs"] else None,
-               "simulation_s": timing["sim_s"], "task_s": timing["task_s"],
+               "simulation_s": timing["sim_s"], "task_s": timing["task_s"], "task_cpu_s": timing["cpu_s"],
                "files": {"table": str(csv_path), "netcdf": str(nc_path),
                          "fields": str(fields_path) if fields_path else None,
                          "sensitivity": sens}}
