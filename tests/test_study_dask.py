@@ -120,3 +120,12 @@ def test_killed_study_resumes_to_the_same_table(reference, tmp_path):
     assert (out / "runs.csv").read_text() == want
     import json
     assert json.loads((out / "summary.json").read_text())["ran_now"] == 12 - done
+
+
+def test_bench_study_quick_measures_both_executors():
+    from taichi_bone.study.benchmark import bench_study
+    rows = {r["name"]: r for r in bench_study(quick=True, n_runs=8, chunk=4)}
+    assert set(rows) == {"study_runs_per_s_one_process", "study_overhead_one_process",
+                         "study_runs_per_s_local_cluster", "study_overhead_per_task", "study_parallel_efficiency"}
+    assert rows["study_runs_per_s_local_cluster"]["workers"] >= 1
+    assert all(r["value"] > 0 for r in rows.values())

@@ -113,3 +113,59 @@ def figure(path, design: Design, rows: list[dict], outputs: list[str] | None = N
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)
+
+
+#: outputs that :func:`report` summarises, and the site-specificity ratios it derives from the run table
+REPORT_OUTPUTS = ("area_change_end", "loss_endosteal_third", "loss_periosteal_third", "loss_near_neutral_axis",
+                  "loss_far_from_neutral_axis", "cortical_porosity")
+DERIVED = {
+    "endosteal_to_periosteal": ("loss_endosteal_third", "loss_periosteal_third",
+                                "mean fbm loss of the endosteal third over that of the periosteal third"),
+    "far_to_near_axis": ("loss_far_from_neutral_axis", "loss_near_neutral_axis",
+                         "mean fbm loss far from the neutral axis over that near it"),
+}
+
+
+def _col(recs: list[dict], name: str) -> np.ndarray:
+    return np.array([r[name] if isinstance(r.get(name), float) else np.nan for r in recs])
+
+
+def report(folder, figure_path=None) -> str:
+    """A Markdown summary of a finished SALib study in ``folder``: the spread of the main outputs, the Sobol'
+    indices of the main outputs and of the site-specificity ratios (:data:`DERIVED`), and a figure.
+
+    Args:
+        folder: the study's result folder (``study.toml`` and ``runs.csv`` are read).
+        figure_path: where to draw the tornado of the reported outputs (None: no figure).
+
+    Returns:
+        Markdown text (tables computed from the run table; nothing typed in).
+    """
+    from .spec import load_study
+    from .store import read_table
+    folder = Path(folder)
+    study = load_study(folder / "study.toml")
+    recs = read_table(folder / "runs.csv")
+    cols = {n: _col(recs, n) for n in REPORT_OUTPUTS}
+    for name, (num, den, _doc) in DERIVED.items():
+        cols[name] = _col(recs, num) / _col(recs, den)
+    lines = [f"Runs: {len(recs)} ({sum(1 for r in recs if r['error'])} failed); design {study.design.method}, "
+             f"N = {study.design.N}, D = {len(study.design.factors)}.", "",
+             "| output | mean | 5 % | median | 95 % |", "|---|---|---|---|---|"]
+    for n, v in cols.items():
+        q = np.nanpercentile(v, [5, 50, 95])
+        lines.append(f"| {n} | {np.nanmean(v):.4g} | {q[0]:.4g} | {q[1]:.4g} | {q[2]:.4g} |")
+    rows = sensitivity_table(study.design, study.X, cols)
+    names = study.design.names
+    lines += ["", "Total-order Sobol' indices ST ± their 95 % bootstrap half-width (first-order S1 in brackets):",
+              "", "| parameter | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    by = {(r["output"], r.get("parameter")): r for r in rows}
+    for p in names:
+        cells = []
+        for n in cols:
+            r = by.get((n, p))
+            cells.append(f"{r['ST']:.3f} ± {r['ST_conf']:.3f} ({r['S1']:.3f})" if r and "ST" in r else "-")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    if figure_path is not None:
+        figure(figure_path, study.design, rows, outputs=list(cols), title=f"{study.name}: Sobol' indices")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,18 @@
+#!/usr/bin/env python3
+"""Thin entry point: a Markdown summary (and a figure) of a finished sensitivity study's result folder."""
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("folder", help="the study's result folder (taichi-bone study ... --out FOLDER)")
+    ap.add_argument("--figure", default=None, help="where to draw the S1/ST figure of the reported outputs")
+    args = ap.parse_args(argv)
+    from taichi_bone.study.analyze import report
+    print(report(args.folder, args.figure), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
