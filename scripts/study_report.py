@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Thin entry point: a Markdown summary (and a figure) of a finished sensitivity study's result folder."""
+"""Thin entry point: a Markdown summary (and a figure) of a finished study's result folder."""
 import argparse
 import sys
 
@@ -8,9 +8,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("folder", help="the study's result folder (taichi-bone study ... --out FOLDER)")
     ap.add_argument("--figure", default=None, help="where to draw the S1/ST figure of the reported outputs")
+    ap.add_argument("--columns", default=None, help="comma-separated columns: print the run table instead")
     args = ap.parse_args(argv)
-    from taichi_bone.study.analyze import report
-    print(report(args.folder, args.figure), end="")
+    from taichi_bone.study.analyze import markdown_rows, report
+    if args.columns:
+        print(markdown_rows(args.folder, args.columns.split(",")), end="")
+    else:
+        print(report(args.folder, args.figure), end="")
     return 0
 
 

@@ -214,3 +214,14 @@ def test_failed_run_is_recorded_and_retried_on_resume(tmp_path, monkeypatch):
     s = run_study(load_study(path), tmp_path / "o", workers=0, progress=False, resume=True)
     assert (s["finished"], s["failed"], s["ran_now"]) == (4, 0, 1)
     assert (tmp_path / "o" / "failures.csv").read_text().strip() == "run,scan,scenario,error"
+
+
+def test_fields_only_for_runs_that_ask(tmp_path):
+    import xarray as xr
+    path = _write(tmp_path, SMALL.replace("chunk = 2", "chunk = 2\nfields = [2]"))
+    run_study(load_study(path), tmp_path / "o", workers=0, progress=False)
+    with xr.open_dataset(tmp_path / "o" / "fields.nc") as ds:
+        assert list(ds.data_vars) == ["fbm_run2"]
+        fbm = ds["fbm_run2"].values
+    assert fbm.shape[0] == 3 and np.nanmax(fbm) <= 1.0   # t = 0, 1 and 2 years
+    assert np.nanmean(fbm[-1]) < np.nanmean(fbm[0])       # osteoporosis loses bone

@@ -169,3 +169,15 @@ def report(folder, figure_path=None) -> str:
     if figure_path is not None:
         figure(figure_path, study.design, rows, outputs=list(cols), title=f"{study.name}: Sobol' indices")
     return "\n".join(lines) + "\n"
+
+
+def markdown_rows(folder, columns) -> str:
+    """The run table of ``folder`` as Markdown: scan, scenario and ``columns`` (area changes in %, the rest to
+    3 significant digits)."""
+    from .store import read_table
+    recs = read_table(Path(folder) / "runs.csv")
+    out = ["| scan | scenario | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for r in recs:
+        cells = [f"{100 * r[c]:+.2f} %" if c.startswith("area_change") else f"{r[c]:.3g}" for c in columns]
+        out.append(f"| {r['scan']} | {r['scenario']} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
