@@ -132,7 +132,8 @@ def _col(recs: list[dict], name: str) -> np.ndarray:
 
 def report(folder, figure_path=None) -> str:
     """A Markdown summary of a finished SALib study in ``folder``: the spread of the main outputs, the Sobol'
-    indices of the main outputs and of the site-specificity ratios (:data:`DERIVED`), and a figure.
+    indices of the main outputs and of the site-specificity ratios (:data:`DERIVED`), the rank correlations
+    that give the direction of each effect, and a figure.
 
     Args:
         folder: the study's result folder (``study.toml`` and ``runs.csv`` are read).
@@ -165,6 +166,14 @@ def report(folder, figure_path=None) -> str:
         for n in cols:
             r = by.get((n, p))
             cells.append(f"{r['ST']:.3f} ± {r['ST_conf']:.3f} ({r['S1']:.3f})" if r and "ST" in r else "-")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    from scipy.stats import spearmanr
+    lines += ["", "Spearman rank correlation of each parameter with each output (the direction of its effect):", "",
+              "| parameter | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for p in names:
+        x = _col(recs, p)
+        cells = [f"{spearmanr(x, v, nan_policy='omit')[0]:+.2f}" if np.ptp(v[np.isfinite(v)]) > 0 else "-"
+                 for v in cols.values()]
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
     if figure_path is not None:
         figure(figure_path, study.design, rows, outputs=list(cols), title=f"{study.name}: Sobol' indices")
