@@ -118,7 +118,7 @@ def test_unreadable_scan_exits_2(tmp_path, capsys):
 
 
 def test_unreachable_scheduler_exits_2_quickly(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(execute, "CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(execute, "CONNECT_TIMEOUT_S", 1.0)
     p = _write(tmp_path, SMALL)
     t0 = time.perf_counter()
     rc = cli.main(["study", str(p), "--out", str(tmp_path / "o"), "--quiet",
