@@ -194,6 +194,10 @@ def test_result_folder_rules(cluster_study, capsys):
     assert cli.main(["study", str(path), "--out", str(out), "--quiet", "--workers", "0", "--resume",
                      "--set", "loads.bending_moment_Nm=40"]) == 2
     assert "bending_moment_Nm" in capsys.readouterr().err
+    # --overwrite replaces it: every run again (in this process), the same table
+    assert cli.main(["study", str(path), "--out", str(out), "--quiet", "--workers", "0", "--overwrite"]) == 0
+    assert (out / "runs.csv").read_text() == before
+    assert json.loads((out / "summary.json").read_text())["ran_now"] == 4
 
 
 def test_failed_run_is_recorded_and_retried_on_resume(tmp_path, monkeypatch):
