@@ -1,6 +1,6 @@
 """What a study records per run: one registry of named outputs, each a function of one finished run.
 
-The site measures are those the paper's claims are about [P §3.2-§3.3, Figs. 6-8]: loss by cortical third
+The site measures are those the paper's claims are about [P §3.2, §4, Figs. 6-8]: loss by cortical third
 (periosteal, middle, endosteal), by envelope (endosteal, intracortical, periosteal), near vs far from the
 neutral axis, and the cortical thickness and porosity. They are computed on the model grid from the initial
 fbm and the fbm at the output times (docs/studies.md §Outputs gives every column).
@@ -246,7 +246,7 @@ OUTPUTS: dict[str, Output] = {
     "envelopes": Output("bone area lost (mm²) at the endosteal envelope (marrow and cortex within 1.6 mm of it), "
                         "intracortically and at the periosteal envelope", _envelopes),
     "neutral_axis": Output("mean fbm loss in the cortex within 3 mm of the neutral axis and at least 8 mm from it "
-                           "[P §3.3, Fig. 8]", _neutral_axis),
+                           "[P §3.2, §4, Fig. 8]", _neutral_axis),
     "cortex": Output("cortical thickness (mm) and porosity at t = 0 and at the end", _cortex),
 }
 
