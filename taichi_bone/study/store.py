@@ -165,13 +165,18 @@ def _write_netcdf(path: Path, study, cols: list[str], recs: list[dict]) -> Path:
     ds = xr.Dataset(data, coords={"run": [rec["run"] for rec in recs]},
                     attrs={"title": f"taichi-bone study {study.name}", "design": study.design.method,
                            "study_toml": study.text})
+    return _save_dataset(ds, path, "the run table")
+
+
+def _save_dataset(ds, path: Path, what: str) -> Path:
+    """Write an xarray Dataset as NetCDF to a temporary name and rename it (complete or absent)."""
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     try:
         ds.to_netcdf(tmp)
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        raise write_error(path, e, "the run table") from None
+        raise write_error(path, e, what) from None
     return path
 
 
@@ -204,11 +209,7 @@ def write_fields(out: Path, study, bodies: list) -> Path | None:
                                    attrs={"scan": study.scans[run.scan].label,
                                           "scenario": study.scenarios[run.scenario].name}))
     ds = xr.merge([a.to_dataset() for a in arrays], compat="override", join="outer")
-    path = Path(out) / "fields.nc"
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    ds.to_netcdf(tmp)
-    os.replace(tmp, path)
-    return path
+    return _save_dataset(ds, Path(out) / "fields.nc", "the fields")
 
 
 def read_table(path) -> list[dict]:
