@@ -189,6 +189,15 @@ def plan_workers(workers: int | None, threads_per_worker: int | None) -> tuple[i
     return n, tpw
 
 
+def check_workers(client) -> None:
+    """Refuse a cluster with a multi-threaded worker: two tasks at once in one process would share its Taichi
+    runtime, which is not thread-safe."""
+    threaded = [w for w, info in client.scheduler_info()["workers"].items() if info.get("nthreads", 1) != 1]
+    if threaded:
+        raise BadInput(f"Dask worker {threaded[0]} runs several threads; Taichi is not thread-safe, so start "
+                       "the workers with --nthreads 1 (and --nworkers N for N processes)")
+
+
 def connect(scheduler: str | None, workers: int, threads_per_worker: int):
     """A :class:`distributed.Client`: to ``scheduler`` (an address) or to a new LocalCluster of ``workers``
     single-threaded worker processes. Returns ``(client, cluster or None)``.
@@ -210,11 +219,11 @@ def connect(scheduler: str | None, workers: int, threads_per_worker: int):
             client.close()
             raise BadInput(f"the Dask scheduler at {scheduler!r} has no worker; start one with `dask worker "
                            f"{scheduler} --nthreads 1`") from None
-        threaded = [w for w, info in client.scheduler_info()["workers"].items() if info.get("nthreads", 1) != 1]
-        if threaded:
+        try:
+            check_workers(client)
+        except BadInput:
             client.close()
-            raise BadInput(f"Dask worker {threaded[0]} runs several threads; Taichi is not thread-safe, so start "
-                           "the workers with --nthreads 1 (and --nworkers N for N processes)")
+            raise
         return client, None
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)

@@ -60,6 +60,7 @@ def run_study(study: Study, out, *, scheduler: str | None = None, workers: int |
             own = (client, cluster)
         threads = tpw if (scheduler or n_workers > 0) else None
     else:
+        execute.check_workers(client)
         threads = 1 if threads_per_worker is None else int(threads_per_worker)
     try:
         with outdir.claim(out, marker=store.MARKER, resume=resume, overwrite=overwrite, what="study",
