@@ -229,3 +229,14 @@ def test_fields_only_for_runs_that_ask(tmp_path):
         fbm = ds["fbm_run2"].values
     assert fbm.shape[0] == 3 and np.nanmax(fbm) <= 1.0   # t = 0, 1 and 2 years
     assert np.nanmean(fbm[-1]) < np.nanmean(fbm[0])       # osteoporosis loses bone
+
+
+def test_multithreaded_workers_are_refused(tmp_path):
+    """Taichi is not thread-safe: a cluster whose worker runs two threads is refused before anything is written."""
+    from distributed import Client, LocalCluster
+    from taichi_bone.errors import BadInput
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as c, \
+            Client(c) as client:
+        with pytest.raises(BadInput, match="--nthreads 1"):
+            run_study(load_study(_write(tmp_path, SMALL)), tmp_path / "o", client=client, progress=False)
+    assert not (tmp_path / "o").exists()
