@@ -41,13 +41,15 @@ def _resolve(args, extra_sets=()):
 
 
 def _flag_sets(args) -> list[str]:
+    """The dedicated flags given as ``--set`` strings (written as TOML values, so booleans stay booleans)."""
+    from .config import format_set
     sets = []
     for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
                       ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap"),
                       ("scenario", "run.scenario"), ("out", "run.out"), ("resume", "run.resume")):
         v = getattr(args, flag, None)
         if v is not None and v is not False:
-            sets.append(f"{key}={json.dumps(v) if isinstance(v, str) else v}")
+            sets.append(format_set(key, v))
     return sets
 
 
@@ -95,13 +97,19 @@ def cmd_run(args):
     section = _section_from(cfg)
     out = Path(args.out) if args.out else Path(cfg.run.out) / scen.name
     # what is saved with the result reruns it: the resolved parameters plus the explicit scenario table
-    saved = dataclasses.replace(cfg, scenario=scen.to_dict(), run=dataclasses.replace(cfg.run, out=str(out)))
+    saved = dataclasses.replace(cfg, scenario=scen.to_dict(),
+                                run=dataclasses.replace(cfg.run, out=str(out), resume=False))
     _say(args, preset_banner([cfg.params]))
     _say(args, f"{scen.name}: {scen.description}; {section.mask.sum()} RVEs at {section.spacing_mm} mm; "
-               f"stimulus {cfg.params.stimulus.kind}; writing {out}/")
+               f"stimulus {cfg.params.stimulus.kind}; {'resuming' if cfg.run.resume else 'writing'} {out}/")
     summary = run_case(section, cfg.params, scen, out, progress=not args.quiet,
                        dumps=cfg.run.dump_pictures and not args.no_dumps, config_toml=saved.to_toml(),
-                       resume=cfg.run.resume, fbm_cap=_cap(cfg), runtime_info=rt.to_dict())
+                       resume=cfg.run.resume, overwrite=args.overwrite, fbm_cap=_cap(cfg),
+                       runtime_info=rt.to_dict(), notify=lambda msg: _say(args, msg))
+    if summary.get("already_finished"):
+        _say(args, f"{out} already holds this run, finished at day {summary['duration_days']:g}; nothing changed "
+                   "(use --overwrite to run it again)")
+        return 0
     n_hi = summary.get("n_rve_start_unstable_high", [0])[0]
     _say(args, f"total bone area {summary['bone_area_initial_mm2'][0]:.2f} -> {summary['bone_area_final_mm2'][0]:.2f}"
                f" mm² ({100 * summary['relative_area_change_final'][0]:+.3f} %) in {summary['wall_s']:.2f} s")
@@ -347,7 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", nargs="?", default=None, help="baseline | osteoporosis | disuse | FILE.toml")
     p.add_argument("--out", default=None, help="output directory (default results/SCENARIO)")
     p.add_argument("--years", type=float, default=None, help="duration for baseline/osteoporosis (default 40)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last interval")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in --out from its last interval (same inputs only)")
+    p.add_argument("--overwrite", action="store_true", help="replace the result already in --out")
     p.add_argument("--no-dumps", action="store_true", help="do not write field PNGs and the GIF")
 
     p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %%/yr loss), kappa (1.8 %% in 6 months of disuse) "

@@ -49,6 +49,7 @@ __all__ = [
     "RunOptions",
     "describe_keys",
     "format_config_table",
+    "format_set",
     "parse_set",
     "provenance",
     "resolve",
@@ -235,6 +236,12 @@ def parse_set(item: str) -> tuple[str, str, Any]:
             raise BadInput(f"override {item!r}: cannot read {raw!r} as a TOML value; quote strings, "
                            "write numbers as 1.0 or 1e-3, arrays as [[0, 2.954]]") from None
     return section, key, value
+
+
+def format_set(key: str, value: Any) -> str:
+    """The ``section.key=value`` override that :func:`parse_set` reads back as ``value`` (the TOML writer's text:
+    ``True`` becomes ``true``, strings are quoted)."""
+    return f"{key}={_value(value)}"
 
 
 def validate_scenario(table: dict) -> dict:

@@ -84,7 +84,7 @@ def write_error(path, exc: OSError, what: str = "results") -> BadInput:
     code = getattr(exc, "errno", None)
     reason = exc.strerror or str(exc)
     if code in (errno.ENOSPC, errno.EDQUOT):
-        fix = "free disk space (everything written so far is kept) or choose another --out"
+        fix = "free disk space or choose another --out"
     elif code in (errno.EROFS, errno.EACCES, errno.EPERM):
         fix = "choose a writable folder with --out"
     else:

@@ -18,19 +18,29 @@ Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
   ``scenario_json``, ``params_json``, ``provenance``, ``arch``, ``precision``, ``title``; dicts are stored
   as JSON), plus ``Conventions = 'CF-1.8'``, the section geometry and the creation date.
 
-A snapshot counts as written once its ``time_day`` is: the writer stores it last, after the fields and the
-series, then syncs the file. Readers ignore trailing records whose ``time_day`` is still the NaN fill.
+A snapshot counts as written once its ``time_day`` is: the writer flushes the fields and the series first,
+then stores ``time_day`` and syncs again. Readers ignore trailing records whose ``time_day`` is still the NaN
+fill, so a crash or a full disk mid-write costs at most the interval in flight.
 
-This module depends only on NumPy, netCDF4 and :mod:`taichi_bone.section` (the bottom layer of STYLE.md).
+Snapshot variables are stored uncompressed with HDF5's Fletcher-32 checksum, one chunk per member, time and
+field: compression halved the file but cost more than the kernels at fine grids (``docs/benchmarks.md``),
+and the checksums let a reader tell a file cut short by a crash (:class:`DamagedResult`) from a good one;
+:func:`salvage` then copies the intact snapshots into a new file. ``nccopy -d 1 -s`` compresses a finished
+file losslessly.
+
+This module depends only on NumPy, netCDF4, :mod:`taichi_bone.section` and :mod:`taichi_bone.outdir` (the
+bottom layer of STYLE.md).
 """
 from __future__ import annotations
 
 import contextlib
 import csv
 import datetime as _dt
+import errno
 import json
 import math
 import os
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -42,9 +52,14 @@ import netCDF4
 import numpy as np
 
 from .errors import BadInput
+from .outdir import write_error
 from .section import Section
 
-__all__ = ["FIELDS", "SERIES", "LastState", "Result", "ResultWriter", "csv_path_for", "guess_units", "open_result"]
+__all__ = ["FIELDS", "SERIES", "LastState", "Result", "ResultWriter", "DamagedResult", "csv_path_for",
+           "guess_units", "open_result", "salvage"]
+
+#: Storage of the snapshot variables: uncompressed, checksummed (see the module docstring for why).
+SNAPSHOT_STORAGE = {"zlib": False, "fletcher32": True}
 
 #: Snapshot grid variables: name -> (units, long_name).
 FIELDS: dict[str, tuple[str, str]] = {
@@ -99,6 +114,18 @@ def _fsync(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _sync(ds, path: Path) -> None:
+    """Flush the dataset to the operating system and the disk (the one place that does; tests make it fail)."""
+    ds.sync()
+    _fsync(path)
+
+
+def _room_for(folder: Path, nbytes: int) -> tuple[bool, int]:
+    """``(room, free)``: whether ``folder``'s filesystem has ``nbytes`` free, and how many it has."""
+    free = shutil.disk_usage(folder).free
+    return free >= nbytes, free
 
 
 def _attr_value(v: Any) -> Any:
@@ -162,21 +189,28 @@ class ResultWriter:
         self.fields = {**FIELDS, **dict(extra_fields or {})}
         self.series = {**SERIES, **dict(extra_series or {})}
         self.n_members = int(k)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+        except OSError as e:
+            raise write_error(self.path, e) from None
         ds.set_auto_mask(False)
         self._ds = ds
         try:
             self._define(ds, section, vals, dict(attrs or {}))
+            ds.sync()
+            if self.csv_path is not None:
+                with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
+                    csv.writer(f).writerow(self._csv_header())
+        except OSError as e:
+            with contextlib.suppress(Exception):
+                ds.close()
+            raise write_error(self.path, e) from None
         except Exception:
             ds.close()
             raise
-        ds.sync()
         self._n = 0
         self._last_time = -math.inf
-        if self.csv_path is not None:
-            with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
-                csv.writer(f).writerow(self._csv_header())
 
     # -- schema -----------------------------------------------------------------------------------------
     def _define(self, ds, section: Section, members: dict, attrs: dict) -> None:
@@ -189,7 +223,7 @@ class ResultWriter:
         v = ds.createVariable("member", "i4", ("member",))
         v.long_name = "ensemble member index"
         v[:] = np.arange(k, dtype=np.int32)
-        v = ds.createVariable("time_day", "f8", ("time",), fill_value=np.nan)
+        v = ds.createVariable("time_day", "f8", ("time",), fill_value=np.nan, fletcher32=True)
         v.units, v.long_name, v.axis = "day", "simulated time since the start of the scenario", "T"
         y = section.y0_mm + section.spacing_mm * np.arange(ny)
         z = section.z0_mm + section.spacing_mm * np.arange(nz)
@@ -215,11 +249,12 @@ class ResultWriter:
             v[:] = arr.astype(np.float64 if dtype == "f8" else np.int64)
         ny_, nz_ = section.shape
         for name, (units, ln) in self.fields.items():
-            v = ds.createVariable(name, "f8", ("member", "time", "y", "z"), fill_value=np.nan, zlib=True,
-                                  complevel=4, shuffle=True, chunksizes=(1, 1, ny_, nz_))
+            v = ds.createVariable(name, "f8", ("member", "time", "y", "z"), fill_value=np.nan,
+                                  chunksizes=(1, 1, ny_, nz_), **SNAPSHOT_STORAGE)
             v.units, v.long_name, v.coordinates = units, ln, "time_day y_mm z_mm"
         for name, (units, ln) in self.series.items():
-            v = ds.createVariable(name, "f8", ("member", "time"), fill_value=np.nan, chunksizes=(k, 64))
+            v = ds.createVariable(name, "f8", ("member", "time"), fill_value=np.nan, chunksizes=(k, 64),
+                                  fletcher32=True)
             v.units, v.long_name, v.coordinates = units, ln, "time_day"
         ds.setncatts({str(a): _attr_value(b) for a, b in attrs.items()})
         ds.Conventions = "CF-1.8"
@@ -307,29 +342,56 @@ class ResultWriter:
             a = np.broadcast_to(np.asarray(a, dtype=np.float64), (self.n_members,))
             vals[name] = a
         i, ds = self._n, self._ds
+        if ds is None:
+            raise BadInput(f"{self.path.name} is closed (an earlier write failed); reopen it with "
+                           "ResultWriter.resume")
+        need = 16 * (len(self.fields) * self.n_members * self.section.fbm.size + len(self.series) + 1) + (1 << 16)
+        room, free = _room_for(self.path.parent, need)
+        if not room:  # refuse before writing: a write cut short by a full disk could leave HDF5 half-updated
+            self._fail(OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: {free / 1e6:.1f} MB free, the next "
+                                             f"interval needs {need / 1e6:.1f} MB"))
         if i < len(ds.dimensions["time"]):  # overwriting an incomplete record left by a crash: clear it
             k, (ny, nz) = self.n_members, self.section.shape
             for name in self.fields:
                 grids.setdefault(name, np.full((k, ny, nz), np.nan))
             for name in self.series:
                 vals.setdefault(name, np.full(k, np.nan))
-        for name, g in grids.items():
-            ds[name][:, i, :, :] = g
-        for name, a in vals.items():
-            ds[name][:, i] = a
-        ds["time_day"][i] = t  # last: marks the snapshot complete
-        ds.sync()
-        _fsync(self.path)
+        try:
+            for name, g in grids.items():
+                ds[name][:, i, :, :] = g
+            for name, a in vals.items():
+                ds[name][:, i] = a
+            ds.sync()             # the data on disk before the time that marks it complete
+            ds["time_day"][i] = t
+            _sync(ds, self.path)
+            if self.csv_path is not None:
+                with open(self.csv_path, "a", newline="", encoding="utf-8") as f:
+                    w = csv.writer(f)
+                    for m in range(self.n_members):
+                        w.writerow(self._csv_row(t, m, {s: (vals[s][m] if s in vals else np.nan)
+                                                        for s in self.series}))
+                    f.flush()
+                    os.fsync(f.fileno())
+        except (OSError, RuntimeError) as e:  # netCDF4 reports HDF5 write failures as RuntimeError
+            if isinstance(e, RuntimeError) and shutil.disk_usage(self.path.parent).free < need:
+                e = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self._fail(e)
         self._n, self._last_time = i + 1, t
-        if self.csv_path is not None:
-            with open(self.csv_path, "a", newline="", encoding="utf-8") as f:
-                w = csv.writer(f)
-                for m in range(self.n_members):
-                    w.writerow(self._csv_row(t, m, {s: (vals[s][m] if s in vals else np.nan)
-                                                    for s in self.series}))
-                f.flush()
-                os.fsync(f.fileno())
         return i
+
+    def _fail(self, exc: Exception) -> None:
+        """Close the file after a failed write and raise the one sentence: what failed, what is kept, what to do."""
+        with contextlib.suppress(Exception):
+            self._ds.close()
+        self._ds = None
+        with contextlib.suppress(BadInput):   # what the file holds now (an interval whose time was stored counts)
+            done = Result(self.path)
+            self._n, self._last_time = done.n_times, float(done.times[-1]) if done.n_times else -math.inf
+        kept = (f"the {self._n} intervals up to day {self._last_time:g} are kept and --resume continues from there"
+                if self._n else "no interval was complete yet")
+        if not isinstance(exc, OSError):
+            exc = OSError(errno.EIO, str(exc))
+        raise BadInput(f"{write_error(self.path, exc, 'the next interval')}; {kept}") from None
 
     def _csv_header(self) -> list[str]:
         return ["time_day", "member", *self.series]
@@ -381,23 +443,166 @@ class ResultWriter:
         try:
             ds = netCDF4.Dataset(p, "a")
             ds.set_auto_mask(False)
+        except PermissionError as e:
+            raise write_error(p, e) from None
         except OSError as e:
-            raise BadInput(f"cannot resume: {str(p)!r} is not a readable NetCDF4 result ({e})") from None
+            raise _damage(p, e) or BadInput(f"cannot resume: {str(p)!r} is not a readable NetCDF4 result ({e})") \
+                from None
         if "field_names" not in ds.ncattrs():
             ds.close()
             raise BadInput(f"cannot resume: {str(p)!r} is not a taichi-bone result file")
         return cls(p, _section_from(ds), write_csv=write_csv, _open=ds)
 
     def close(self) -> None:
-        if self._ds is not None and self._ds.isopen():
-            self._ds.close()
-        self._ds = None
+        """Close the file (everything appended is already on disk)."""
+        ds, self._ds = self._ds, None
+        if ds is not None and ds.isopen():
+            try:
+                ds.close()
+            except RuntimeError as e:
+                raise write_error(self.path, OSError(errno.EIO, str(e))) from None
 
     def __enter__(self) -> ResultWriter:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+class DamagedResult(BadInput):
+    """A result file that cannot be read as written: cut short (a crash or a full disk while writing) or with a
+    failed checksum. :func:`salvage` copies what is intact.
+
+    Attributes:
+        path: the file. size: its length (bytes). expected: the length its HDF5 superblock records (None when
+            the file is not cut short).
+    """
+
+    def __init__(self, path, detail: str, expected: int | None = None):
+        self.path, self.size, self.expected = Path(path), Path(path).stat().st_size, expected
+        what = (f"is cut short ({self.size} of {expected} bytes, probably by a crash while it was written)"
+                if expected else f"is damaged ({detail})")
+        super().__init__(f"{str(self.path)!r} {what}; `taichi-bone view` shows its intact intervals and --resume "
+                         "repairs it (the damaged file is kept beside it)")
+
+
+def _stored_eof(path: Path) -> int | None:
+    """The end-of-file address in the HDF5 superblock (bytes), or None for a file that is not HDF5."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not head.startswith(_HDF5_SIGNATURE) or len(head) < 48:
+        return None
+    version = head[8]
+    if version in (0, 1):   # superblock v0/v1: size of offsets at byte 13, then base, free-space, EOF addresses
+        size, at = head[13], (40 if version == 0 else 44)
+    else:                   # v2/v3: size of offsets at byte 9, then base, extension, EOF addresses
+        size, at = head[9], 28
+    if size != 8:
+        return None
+    return int.from_bytes(head[at:at + 8], "little")
+
+
+def _damage(path: Path, exc: Exception) -> DamagedResult | None:
+    """The :class:`DamagedResult` that explains a failed open or read of ``path`` (None: not a damaged HDF5 file)."""
+    eof = _stored_eof(path)
+    if eof is None:
+        return None
+    size = path.stat().st_size
+    return DamagedResult(path, str(exc), expected=eof if eof > size else None)
+
+
+def _intact_count(ds) -> int:
+    """Leading snapshots whose time, fields and series all read back (checksums pass) with increasing times."""
+    try:
+        t = _arr(ds["time_day"]).astype(np.float64)
+    except (RuntimeError, OSError):
+        return 0
+    names = ds.field_names.split() + ds.series_names.split()
+    last = -math.inf
+    for i in range(_n_complete(t)):
+        if not t[i] > last:
+            return i
+        try:
+            for name in names:
+                ds[name][:, i]
+        except (RuntimeError, OSError, IndexError):
+            return i
+        last = t[i]
+    return _n_complete(t)
+
+
+def _copy(src, dest: Path, n: int) -> None:
+    """Write ``src`` with its first ``n`` time records into a new file ``dest`` (same schema, storage and attributes)."""
+    tmp = dest.with_name(dest.name + ".part")
+    dst = netCDF4.Dataset(tmp, "w", format="NETCDF4")
+    try:
+        dst.set_auto_mask(False)
+        for name, dim in src.dimensions.items():
+            dst.createDimension(name, None if dim.isunlimited() else len(dim))
+        for name, v in src.variables.items():
+            f = v.filters() or {}
+            chunks = v.chunking()
+            kw = {"zlib": bool(f.get("zlib")), "shuffle": bool(f.get("shuffle")),
+                  "fletcher32": bool(f.get("fletcher32")), "complevel": int(f.get("complevel") or 4),
+                  "chunksizes": None if chunks in ("contiguous", None) else chunks}
+            attrs = {a: v.getncattr(a) for a in v.ncattrs()}
+            w = dst.createVariable(name, v.dtype, v.dimensions, fill_value=attrs.pop("_FillValue", None), **kw)
+            w.setncatts(attrs)
+            if "time" in v.dimensions:
+                idx = tuple(slice(0, n) if d == "time" else slice(None) for d in v.dimensions)
+                if n:
+                    w[idx] = v[idx]
+            else:
+                w[...] = v[...]
+        dst.setncatts({a: src.getncattr(a) for a in src.ncattrs()})
+    finally:
+        dst.close()
+    os.replace(tmp, dest)
+
+
+def salvage(path, dest) -> int:
+    """Copy the intact snapshots of a damaged result file into a new file.
+
+    A file cut short is first extended with zeros (on a scratch copy) to the length its superblock records, so
+    that HDF5 opens it; snapshots are intact up to the first whose time, fields or series fail to read or whose
+    checksum fails (the zeros never pass).
+
+    Args:
+        path: the damaged result file (left unchanged).
+        dest: the new file (replaced atomically when the copy is complete).
+
+    Returns:
+        The number of intact snapshots in ``dest``.
+
+    Raises:
+        BadInput: nothing of the file can be read (its header or coordinates are lost).
+    """
+    path, dest = Path(path), Path(dest)
+    scratch = dest.with_name(dest.name + ".scratch")
+    shutil.copyfile(path, scratch)
+    try:
+        eof = _stored_eof(scratch) or 0
+        if eof > scratch.stat().st_size:
+            os.truncate(scratch, eof)
+        try:
+            ds = netCDF4.Dataset(scratch, "r")
+        except OSError as e:
+            raise BadInput(f"{str(path)!r} is damaged beyond repair ({e}); rerun with --overwrite") from None
+        try:
+            ds.set_auto_mask(False)
+            n = _intact_count(ds)
+            _copy(ds, dest, n)
+        except (RuntimeError, OSError) as e:
+            raise BadInput(f"{str(path)!r} is damaged beyond repair (its header or coordinates do not read: {e}); "
+                           "rerun with --overwrite") from None
+        finally:
+            ds.close()
+    finally:
+        scratch.unlink(missing_ok=True)
+    return n
 
 
 def _n_complete(t: np.ndarray) -> int:
@@ -461,10 +666,13 @@ class Result:
         try:
             ds = netCDF4.Dataset(self.path, "r")
         except OSError as e:
-            raise BadInput(f"{str(self.path)!r} is not a readable NetCDF4 file ({e})") from None
+            raise _damage(self.path, e) or BadInput(f"{str(self.path)!r} is not a readable NetCDF4 file ({e})") \
+                from None
         try:
             ds.set_auto_mask(False)
             yield ds
+        except RuntimeError as e:  # an HDF5 read error: a failed checksum or a lost chunk
+            raise DamagedResult(self.path, str(e)) from None
         finally:
             ds.close()
 

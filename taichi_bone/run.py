@@ -10,32 +10,39 @@ It writes, into ``out_dir``:
 * ``summary.json``: loss figures, the preset and its caveat, timings.
 
 Everything is written as it is produced, so an interrupted run loses nothing already computed and
-can be resumed with ``resume=True``.
+can be resumed with ``resume=True``. The folder rules (no silent replacement, one writer at a time, resume only
+from the same inputs) are :mod:`taichi_bone.outdir`'s.
 """
 from __future__ import annotations
 
 import json
+import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .errors import BadInput
+from . import __version__, outdir, runtime
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import Scenario
 from .section import Section
 from .simulation import Simulation, instability_bands
 
 
-def progress_bar(total_days: float, enabled: bool, desc: str):
-    """A tqdm bar in years and its ``update(t_day, duration)`` callback; ``(None, no-op)`` when disabled."""
+def progress_bar(total_days: float, enabled: bool, desc: str, start_day: float = 0.0):
+    """A tqdm bar in years and its ``update(t_day, duration)`` callback; ``(None, no-op)`` when disabled.
+
+    Args:
+        total_days: where the bar ends (day). enabled: False gives no bar. desc: its label.
+        start_day: where it starts (a resumed run's last interval, day).
+    """
     if not enabled:
         return None, lambda *a: None
     from tqdm import tqdm
-    bar = tqdm(total=round(total_days / 365.0, 3), unit="yr", desc=desc, dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} yr [{elapsed}<{remaining}]")
-    state = {"t": 0.0}
+    bar = tqdm(total=round(total_days / 365.0, 3), initial=round(start_day / 365.0, 3), unit="yr", desc=desc,
+               dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} yr [{elapsed}<{remaining}]")
+    state = {"t": float(start_day)}
 
     def update(t_day, _dur):
         bar.update(round((t_day - state["t"]) / 365.0, 6))
@@ -44,43 +51,105 @@ def progress_bar(total_days: float, enabled: bool, desc: str):
     return bar, update
 
 
+def run_fingerprint(section: Section, members: Sequence[ModelParams], scenario: Scenario, labels: Sequence[str],
+                    fbm_cap: float | None, runtime_info: Mapping | None) -> dict:
+    """What determines a run's result, stored with it: a resume is allowed only when this is unchanged.
+
+    Returns:
+        ``{"version", "section_sha256", "params": {label: parameters}, "scenario", "fbm_cap", "arch",
+        "precision"}`` as plain JSON values (the section is hashed by content: grid, spacing and origin).
+    """
+    rt = dict(runtime_info or {})
+    return {"version": __version__,
+            "section_sha256": outdir.content_hash(np.asarray(section.fbm, dtype=np.float64), section.spacing_mm,
+                                                  section.y0_mm, section.z0_mm),
+            "params": {lab: p.to_dict() for lab, p in zip(labels, members)},
+            "scenario": scenario.to_dict(), "fbm_cap": fbm_cap,
+            "arch": rt.get("arch"), "precision": rt.get("precision")}
+
+
+def _open_for_resume(nc_path: Path, notify: Callable[[str], None]):
+    """The result to continue and its last state (None before the first interval); a damaged file is replaced by
+    a copy of its intact intervals first, the damaged one kept beside it as ``result.damaged.nc``."""
+    from . import results
+    try:
+        res = results.open_result(nc_path)
+        return res, (res.last_state(as_nodes=True) if res.n_times else None)   # the last interval's checksums
+    except results.DamagedResult as e:
+        damaged = nc_path.with_name(f"{nc_path.stem}.damaged{nc_path.suffix}")
+        os.replace(nc_path, damaged)
+        n = results.salvage(damaged, nc_path)
+        notify(f"{e.path} was damaged (kept as {damaged.name}); resuming from its {n} intact intervals")
+    res = results.open_result(nc_path)
+    return res, (res.last_state(as_nodes=True) if res.n_times else None)
+
+
 def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scenario: Scenario, out_dir,
              labels: Sequence[str] | None = None, fbm_cap: float | None = None, progress: bool = True,
-             dumps: bool = True, config_toml: str = "", resume: bool = False, runtime_info: dict | None = None
-             ) -> dict:
+             dumps: bool = True, config_toml: str = "", resume: bool = False, runtime_info: dict | None = None,
+             overwrite: bool = False, notify: Callable[[str], None] | None = None) -> dict:
     """Run ``scenario`` on ``section`` for one parameter set (or an ensemble) and write the results.
 
-    Returns the summary dictionary also written to ``summary.json``.
+    The folder is claimed with :func:`taichi_bone.outdir.claim`: a folder holding a result is refused unless
+    ``resume`` (continue it; the stored :func:`run_fingerprint` must match) or ``overwrite`` (replace it), and
+    a second process writing into the same folder is refused.
+
+    Args:
+        resume: continue the interrupted run in ``out_dir`` (a damaged file is repaired from its intact
+            intervals first); a finished run is left unchanged and its summary returned with
+            ``"already_finished": True``.
+        overwrite: replace the result in ``out_dir``.
+        notify: called with one-line notes for the user (a repaired file); default: nothing.
+
+    Returns:
+        The summary dictionary also written to ``summary.json``.
     """
-    from . import results
     from .config import provenance
 
+    notify = notify or (lambda _msg: None)
     members = list(params) if isinstance(params, (list, tuple)) else [params]
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     nc_path = out / "result.nc"
     sim = Simulation(section, members, scenario, labels=labels, fbm_cap=fbm_cap)
-    start_day = 0.0
-    if resume and nc_path.exists():
-        res = results.open_result(nc_path)
-        last_t, fields = res.last_state()
-        mask = section.mask
-        sim.restore(last_t, {k: np.asarray(v)[:, mask] if np.asarray(v).ndim == 3 else v for k, v in fields.items()})
-        start_day = float(last_t)
-        if start_day >= scenario.duration_days - 1e-9:
-            return json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-    elif resume:
-        raise BadInput(f"cannot resume: {nc_path} does not exist; run without --resume first")
-    if config_toml:
+    if runtime_info is None and runtime.is_initialised():
+        runtime_info = runtime.current().to_dict()
+    fingerprint = run_fingerprint(section, members, scenario, sim.labels, fbm_cap, runtime_info)
+    with outdir.claim(out, marker="result.nc", resume=resume, overwrite=overwrite, what="run",
+                      clear=("result.damaged.nc", "series.csv", "summary.json", "config.toml", "fields")):
+        start_day, state = 0.0, None
+        if resume:
+            res, state = _open_for_resume(nc_path, notify)
+            outdir.check_same(res.attrs.get("fingerprint_json"), fingerprint, out_dir=out, what="run")
+            if res.n_times and res.times[-1] >= scenario.duration_days - 1e-9:
+                summary_path = out / "summary.json"
+                summary = json.loads(summary_path.read_text()) if summary_path.exists() else \
+                    _write_summary(out, sim, scenario, res, section, None, 0.0, None)
+                return {**summary, "already_finished": True}
+            if state is not None:
+                sim.restore(state.time_day, state.fields)
+                start_day = float(state.time_day)
+        try:
+            return _simulate(sim, members, scenario, section, out, nc_path, start_day, resume, dumps, progress,
+                             config_toml, runtime_info, fingerprint, provenance())
+        except OSError as e:   # the summary, the CSV or the pictures (result.nc's own failures say more)
+            raise outdir.write_error(out, e) from None
+
+
+def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_day: float, resume: bool,
+              dumps: bool, progress: bool, config_toml: str, runtime_info, fingerprint: dict, prov: dict) -> dict:
+    """The run itself, in a claimed folder: results written as each interval finishes, then the summary."""
+    from . import results
+    if config_toml and not resume:
         (out / "config.toml").write_text(config_toml)
     desc = sim.describe()
     attrs = {"title": f"taichi-bone {scenario.name} run", "preset": ",".join(desc["presets"]),
              "preset_note": " | ".join(f"{k}: {v}" for k, v in desc["preset_notes"].items()),
              "config_toml": config_toml, "scenario_json": scenario.to_json(),
              "params_json": json.dumps([p.to_dict() for p in members]),
-             "provenance_json": json.dumps(provenance()),
+             "provenance_json": json.dumps(prov),
              "runtime_json": json.dumps(runtime_info or {}),
-             "labels_json": json.dumps(sim.labels)}
+             "labels_json": json.dumps(sim.labels),
+             "fingerprint_json": json.dumps(fingerprint)}
     member_vars = {"PTH_osteoporosis_pM": np.array([p.hormones.PTH_osteoporosis_pM for p in members]),
                    "kappa_pM_per_day": np.array([p.stimulus.kappa_pM_per_day for p in members]),
                    "lambda": np.array([p.stimulus.lambda_ for p in members]),
@@ -103,13 +172,13 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
                                           label=f"{scenario.name}, preset {','.join(desc['presets'])}")
 
     def on_snapshot(snap):
-        if resume and snap.time_day <= start_day + 1e-9:
+        if writer.n_written and snap.time_day <= writer.last_time_day + 1e-9:   # already in the file (resumed)
             return
         writer.append(snap.time_day, snap.fields, snap.series)
         if dumper is not None:
             dumper(snap)
 
-    bar, update = progress_bar(scenario.duration_days - start_day, progress, scenario.name)
+    bar, update = progress_bar(scenario.duration_days, progress, scenario.name, start_day=start_day)
     t0 = time.perf_counter()
     try:
         rec = sim.run(on_snapshot=on_snapshot, progress=update, start_day=start_day)
@@ -119,22 +188,33 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
             bar.close()
     wall = time.perf_counter() - t0
     gif = dumper.finish() if dumper is not None else None
-    rel = rec.relative_area_change()
+    return _write_summary(out, sim, scenario, results.open_result(nc_path), section, rec, wall, gif,
+                          resumed_from_day=start_day if resume else None)
+
+
+def _write_summary(out: Path, sim, scenario, res, section, rec, wall: float, gif, resumed_from_day=None) -> dict:
+    """summary.json from the result file's whole series (a resumed run's record covers only its own part)."""
+    members = sim.members
+    desc = sim.describe()
+    area = res.series("bone_area_mm2")
+    rel = area / area[:, :1] - 1.0
     summary = {"scenario": scenario.name, "scenario_description": scenario.description,
                "presets": desc["presets"], "preset_notes": desc["preset_notes"], "labels": sim.labels,
                "stimulus": [p.stimulus.kind for p in members], "n_rve": sim.n, "spacing_mm": section.spacing_mm,
                "duration_days": scenario.duration_days,
-               "bone_area_initial_mm2": rec.bone_area_mm2[:, 0].tolist(),
-               "bone_area_final_mm2": rec.bone_area_mm2[:, -1].tolist(),
+               "bone_area_initial_mm2": area[:, 0].tolist(),
+               "bone_area_final_mm2": area[:, -1].tolist(),
                "relative_area_change_final": rel[:, -1].tolist(),
                "unstable_fbm_bands": [list(map(list, instability_bands(p))) for p in members],
-               "n_rve_start_unstable_high": rec.n_unstable_start.tolist(),
+               "n_rve_start_unstable_high": sim.n_unstable_start().tolist(),
                "n_rve_start_unstable_low": sim.n_unstable_low_start().tolist(),
                "scheme": members[0].numerics.scheme, "rtol": members[0].numerics.rtol,
-               "wall_s": wall, "first_launch_s_incl_compile": rec.compile_s, "substeps": rec.n_substeps,
-               "rve_steps": rec.rve_steps,
-               "result": str(nc_path), "gif": str(gif) if gif else None}
-    yearly = [i for i, t in enumerate(rec.times_day) if abs(t - 365.0) < 1e-6]
+               "wall_s": wall, "first_launch_s_incl_compile": rec.compile_s if rec else None,
+               "substeps": rec.n_substeps if rec else None, "rve_steps": rec.rve_steps if rec else None,
+               "result": str(out / "result.nc"), "gif": str(gif) if gif else None}
+    if resumed_from_day is not None:
+        summary["resumed_from_day"] = resumed_from_day   # wall_s, substeps and rve_steps count the resumed part
+    yearly = [i for i, t in enumerate(res.times) if abs(t - 365.0) < 1e-6]
     if yearly:
         summary["relative_area_change_first_year"] = rel[:, yearly[0]].tolist()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -21,7 +22,7 @@ import numpy as np
 from . import fielddump
 from .errors import BadInput
 from .plots import nc_index
-from .results import Result, open_result
+from .results import DamagedResult, Result, open_result, salvage
 
 __all__ = ["build_viewer", "display_status", "view"]
 
@@ -132,12 +133,27 @@ def view(result_path, out_dir_if_headless=None, member: int = 0) -> str:
         member: ensemble member shown.
 
     Returns:
-        A one-line message saying what happened.
+        A one-line message saying what happened. A damaged file (cut short by a crash while it was written) is
+        shown from a scratch copy of its intact intervals (:func:`taichi_bone.results.salvage`); the message says so.
     """
-    res = open_result(result_path)
+    path = Path(result_path)
+    try:
+        return _view(open_result(path), path, out_dir_if_headless, member)
+    except DamagedResult as e:
+        with tempfile.TemporaryDirectory(prefix="taichi-bone-view-") as scratch:
+            n = salvage(path, Path(scratch) / path.name)
+            note = (f"{e.path} is damaged ({'cut short' if e.expected else 'a failed read'}); showing its {n} intact "
+                    "intervals (`taichi-bone run ... --resume` repairs it)")
+            if n == 0:
+                raise BadInput(f"{note.split(';')[0]} and holds no intact interval; rerun it with --overwrite") \
+                    from None
+            return note + "; " + _view(open_result(Path(scratch) / path.name), path, out_dir_if_headless, member)
+
+
+def _view(res: Result, path: Path, out_dir_if_headless, member: int) -> str:
     ok, why = display_status()
     if not ok:
-        out = Path(out_dir_if_headless) if out_dir_if_headless else res.path.with_name(res.path.stem + "_pictures")
+        out = Path(out_dir_if_headless) if out_dir_if_headless else path.with_name(path.stem + "_pictures")
         paths = fielddump.dump_result(res.path, out, member=member)
         gifs = [p for p in paths if p.suffix == ".gif"]
         return (f"cannot open a window: {why}; wrote {len(paths) - len(gifs)} PNG and {len(gifs)} GIF "
@@ -145,7 +161,7 @@ def view(result_path, out_dir_if_headless=None, member: int = 0) -> str:
     import matplotlib.pyplot as plt  # only here: a real window needs pyplot's event loop
 
     fig = plt.figure(figsize=(12, 6.5))
-    fig.canvas.manager.set_window_title(f"taichi-bone: {res.path.name}")
+    fig.canvas.manager.set_window_title(f"taichi-bone: {path.name}")
     parts = build_viewer(res, fig, member=member)  # noqa: F841 - the widgets must stay referenced
     plt.show()
-    return f"viewed {res.path} ({res.n_times} snapshots, member {member})"
+    return f"viewed {path} ({res.n_times} snapshots, member {member})"

@@ -41,3 +41,250 @@ def test_check_same_names_what_differs(tmp_path):
         outdir.check_same(stored, {**stored, "params": {"hormones": {"PTH_osteoporosis_pM": 3.1}}}, out_dir=tmp_path)
     with pytest.raises(BadInput, match="without a fingerprint"):
         outdir.check_same(None, stored, out_dir=tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------- the command line
+import errno  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import random  # noqa: E402
+import re  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import netCDF4  # noqa: E402
+import numpy as np  # noqa: E402
+
+from taichi_bone import cli, fielddump, results  # noqa: E402
+
+RUN = ["run", "osteoporosis", "--years", "12", "--spacing-mm", "1.6", "--no-dumps", "--quiet"]
+#: the same command in a fresh process, killed with SIGKILL in the middle of writing interval $KILL_AT
+#: (after its fields reach the file, before the time that marks it complete)
+KILLED = """
+import os, signal, sys
+from taichi_bone import cli, results
+calls, at, sync = [0], int(os.environ["KILL_AT"]), results._sync
+def crash(ds, path):
+    calls[0] += 1
+    if calls[0] == at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    sync(ds, path)
+results._sync = crash
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def _cli(*args, env=None, code=None):
+    """``taichi-bone ARGS`` as a user starts it (or the ``code`` above with the same arguments)."""
+    cmd = [sys.executable, "-c", code, *args] if code else [str(Path(sys.executable).with_name("taichi-bone")), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, **(env or {})})
+
+
+def _variables(path) -> dict:
+    with netCDF4.Dataset(path) as ds:
+        ds.set_auto_mask(False)
+        return {name: np.asarray(v[...]) for name, v in ds.variables.items()}
+
+
+def _assert_bitwise_equal(a_path, b_path):
+    a, b = _variables(a_path), _variables(b_path)
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert a[name].shape == b[name].shape and a[name].dtype == b[name].dtype, name
+        assert a[name].tobytes() == b[name].tobytes(), f"{name} differs"
+
+
+def test_kill_9_mid_write_then_resume_is_bit_for_bit(tmp_path, capsys):
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    assert cli.main([*RUN, "--out", str(ref)]) == 0
+    n = len(results.open_result(ref / "result.nc").times)
+    at = random.SystemRandom().randint(2, n - 1)   # 1 is the t = 0 snapshot; n would leave nothing to resume
+    r = _cli(*RUN, "--out", str(cut), code=KILLED, env={"KILL_AT": str(at)})
+    assert r.returncode == -signal.SIGKILL, (at, r.stderr)
+    assert len(results.open_result(cut / "result.nc").times) == at - 1, at   # the interval in flight is not counted
+    assert cli.main([*RUN, "--out", str(cut)]) == 2                          # never replaced silently
+    assert "--resume" in capsys.readouterr().err
+    assert cli.main([*RUN, "--out", str(cut), "--resume"]) == 0, at
+    _assert_bitwise_equal(ref / "result.nc", cut / "result.nc")
+    s_ref, s_cut = (json.loads((d / "summary.json").read_text()) for d in (ref, cut))
+    assert s_cut["bone_area_initial_mm2"] == s_ref["bone_area_initial_mm2"]     # the whole series, not the part
+    assert s_cut["relative_area_change_final"] == s_ref["relative_area_change_final"]
+    assert (cut / "series.csv").read_text() == (ref / "series.csv").read_text()
+    # resuming the finished run says so and changes nothing
+    before = {p.name: p.read_bytes() for p in cut.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert cli.main([a for a in RUN if a != "--quiet"] + ["--out", str(cut), "--resume"]) == 0
+    assert "already holds this run, finished at day 4380; nothing changed" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in cut.iterdir() if p.is_file()} == before
+
+
+def test_resume_refuses_other_inputs_naming_them(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert cli.main([*RUN, "--years", "2", "--out", str(out)]) == 0
+    capsys.readouterr()
+    before = (out / "result.nc").read_bytes()
+    assert cli.main([*RUN, "--years", "2", "--out", str(out), "--resume",
+                     "--set", "hormones.PTH_osteoporosis_pM=3.0"]) == 2
+    err = capsys.readouterr().err
+    assert "hormones.PTH_osteoporosis_pM: 2.954 in the result, 3.0 now" in err and len(err.splitlines()) == 1
+    assert cli.main([*RUN, "--years", "2", "--out", str(out), "--resume", "--scan", "elderly"]) == 2
+    assert "section_sha256" in capsys.readouterr().err
+    assert (out / "result.nc").read_bytes() == before
+    assert cli.main(["run", "disuse", "--spacing-mm", "1.6", "--no-dumps", "--quiet", "--out", str(out)]) == 2
+    assert "already holds a run result" in capsys.readouterr().err
+    assert (out / "result.nc").read_bytes() == before
+    assert cli.main(["run", "disuse", "--spacing-mm", "1.6", "--no-dumps", "--quiet", "--out", str(out),
+                     "--overwrite"]) == 0
+    assert json.loads((out / "summary.json").read_text())["scenario"] == "disuse"
+
+
+HOLD = """
+import sys, time
+from taichi_bone import outdir
+with outdir.claim(sys.argv[1], marker="result.nc"):
+    print("held", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_second_writer_is_refused_and_a_killed_holder_releases_the_lock(tmp_path, capsys):
+    out = tmp_path / "r"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert cli.main([*RUN, "--years", "1", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"being written by another taichi-bone process (process {holder.pid})" in err
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    assert cli.main([*RUN, "--years", "1", "--out", str(out)]) == 0   # the kernel released the dead holder's lock
+
+
+def _fail_sync_at(monkeypatch, at: int):
+    calls, sync = [0], results._sync
+
+    def full(ds, path):
+        calls[0] += 1
+        if calls[0] == at:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        sync(ds, path)
+    monkeypatch.setattr(results, "_sync", full)
+
+
+def test_full_disk_keeps_earlier_intervals_readable_and_resumes(tmp_path, monkeypatch, capsys):
+    xr = pytest.importorskip("xarray")
+    ref, out = tmp_path / "ref", tmp_path / "full"
+    assert cli.main([*RUN, "--years", "6", "--out", str(ref)]) == 0
+    _fail_sync_at(monkeypatch, 4)
+    assert cli.main([*RUN, "--years", "6", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and len(err.splitlines()) == 1
+    n = int(re.search(r"the (\d+) intervals up to day", err).group(1))
+    assert n in (3, 4)   # the 4th failed after its data and time were handed to HDF5: closing may store it
+    monkeypatch.undo()
+    with xr.open_dataset(out / "result.nc") as ds:
+        t = ds["time_day"].values
+        assert np.isfinite(t[:n]).all() and not np.isfinite(t[n:]).any()
+        good = ds["fbm"].values[:, :n]
+    np.testing.assert_array_equal(good, _variables(ref / "result.nc")["fbm"][:, :n])
+    assert cli.main([*RUN, "--years", "6", "--out", str(out), "--resume"]) == 0
+    _assert_bitwise_equal(ref / "result.nc", out / "result.nc")
+
+
+def test_unwritable_folder_is_one_sentence(tmp_path, monkeypatch, capsys):
+    real_open = os.open
+
+    def read_only(path, flags, *a, **k):
+        if str(path).endswith(outdir.LOCK_NAME):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_open(path, flags, *a, **k)
+    monkeypatch.setattr(os, "open", read_only)
+    assert cli.main([*RUN, "--years", "1", "--out", str(tmp_path / "ro")]) == 2
+    err = capsys.readouterr().err
+    assert "Read-only file system" in err and "writable folder" in err and len(err.splitlines()) == 1
+
+
+def _tmpfs(path: Path, size: str) -> bool:
+    if os.geteuid() != 0:
+        return False
+    path.mkdir(parents=True, exist_ok=True)
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+def test_a_real_full_filesystem(tmp_path, monkeypatch, capsys):
+    xr = pytest.importorskip("xarray")
+    disk = tmp_path / "disk"
+    if not _tmpfs(disk, "400k"):
+        pytest.skip("mounting a small tmpfs needs root")
+    try:
+        # without the free-space check, HDF5 itself meets the full disk in the middle of an interval
+        monkeypatch.setattr(results, "_room_for", lambda folder, nbytes: (True, 1 << 40))
+        assert cli.main([*RUN, "--out", str(disk / "r")]) == 2   # 12 years do not fit in 400 kB
+        err = capsys.readouterr().err
+        assert "No space left on device" in err and len(err.splitlines()) == 1
+        n = int(re.search(r"the (\d+) intervals up to day", err).group(1))
+        with xr.open_dataset(disk / "r" / "result.nc") as ds:
+            assert np.isfinite(ds["time_day"].values[:n]).all() and np.isfinite(ds["fbm"].values[:, n - 1]).any()
+        monkeypatch.undo()   # with it: refused before the interval that does not fit
+        (disk / "r" / "series.csv").unlink()
+        assert cli.main([*RUN, "--out", str(disk / "r"), "--resume"]) == 2
+        assert "MB free, the next interval needs" in capsys.readouterr().err
+    finally:
+        subprocess.run(["umount", "--lazy", str(disk)], check=False)
+
+
+def test_truncated_file_is_detected_and_its_intact_intervals_used(tmp_path, capsys, monkeypatch):
+    ref, out = tmp_path / "ref", tmp_path / "cut"
+    assert cli.main([*RUN, "--years", "6", "--out", str(ref)]) == 0
+    assert cli.main([*RUN, "--years", "6", "--out", str(out)]) == 0
+    nc = out / "result.nc"
+    os.truncate(nc, nc.stat().st_size * 3 // 4)   # a crash on a filesystem that lost the file's tail
+    with pytest.raises(results.DamagedResult, match="cut short"):
+        results.open_result(nc)
+    shown = {}
+
+    def pictures(path, out, member=0):   # what view would draw (drawing itself is tested elsewhere)
+        shown["times"] = results.open_result(path).times
+        return []
+    monkeypatch.setattr(fielddump, "dump_result", pictures)
+    capsys.readouterr()
+    assert cli.main(["view", str(nc), "--out", str(tmp_path / "pictures")]) == 0
+    said = capsys.readouterr().out
+    assert "is damaged (cut short); showing its" in said
+    n = int(re.search(r"showing its (\d+) intact intervals", said).group(1))
+    np.testing.assert_array_equal(shown["times"], results.open_result(ref / "result.nc").times[:n])
+    monkeypatch.undo()
+    assert cli.main([a for a in RUN if a != "--quiet"] + ["--years", "6", "--out", str(out), "--resume"]) == 0
+    assert "was damaged (kept as result.damaged.nc); resuming from its" in capsys.readouterr().out
+    assert (out / "result.damaged.nc").exists()
+    _assert_bitwise_equal(ref / "result.nc", nc)
+
+
+@pytest.mark.slow
+def test_external_kill_9_at_a_random_interval_then_resume(tmp_path):
+    run = ["run", "osteoporosis", "--spacing-mm", "0.2", "--no-dumps", "--quiet"]
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    assert _cli(*run, "--out", str(ref)).returncode == 0
+    n = len(results.open_result(ref / "result.nc").times)
+    at = random.SystemRandom().randint(2, n - 2)
+    proc = subprocess.Popen([str(Path(sys.executable).with_name("taichi-bone")), *run, "--out", str(cut)])
+    try:
+        while proc.poll() is None:
+            try:
+                with netCDF4.Dataset(cut / "result.nc") as ds:
+                    if int(np.isfinite(ds["time_day"][:]).sum()) >= at:
+                        break
+            except (OSError, RuntimeError, IndexError):
+                pass
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    assert _cli(*run, "--out", str(cut), "--resume").returncode == 0
+    _assert_bitwise_equal(ref / "result.nc", cut / "result.nc")

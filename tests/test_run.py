@@ -20,7 +20,7 @@ class _Interrupt(Exception):
 
 
 def _interrupting_bar(at_day):
-    def factory(total, enabled, desc):
+    def factory(total, enabled, desc, **_):
         def update(t_day, _dur):
             if t_day >= at_day:
                 raise _Interrupt()
