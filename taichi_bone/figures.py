@@ -55,7 +55,9 @@ def _run_once(section, members, labels, scenario, out: Path, fbm_cap, progress) 
         s = json.loads(summary.read_text())
         if s.get("labels") == list(labels) and abs(s.get("duration_days", -1) - scenario.duration_days) < 1e-9:
             return out / "result.nc"
-    run_case(section, members, scenario, out, labels=labels, fbm_cap=fbm_cap, progress=progress, dumps=False)
+    # a stored run of other parameters is this folder's own cache entry: replacing it is what was asked
+    run_case(section, members, scenario, out, labels=labels, fbm_cap=fbm_cap, progress=progress, dumps=False,
+             overwrite=True)
     stamp.write_text(key)
     return out / "result.nc"
 

@@ -167,6 +167,7 @@ class ResultWriter:
                  _open: netCDF4.Dataset | None = None):
         self.path = Path(path)
         self.section = section
+        self._inside = np.flatnonzero(section.mask)   # once: Section.mask is a property over the whole grid
         self.csv_path = csv_path_for(self.path) if write_csv else None
         if _open is not None:  # resume
             self._ds = _open
@@ -298,13 +299,13 @@ class ResultWriter:
     def _grid(self, name: str, a) -> np.ndarray:
         a = np.asarray(a, dtype=np.float64)
         k, (ny, nz) = self.n_members, self.section.shape
-        n = int(self.section.mask.sum())
+        n = self._inside.size
         if a.shape == (k, ny, nz):
             return a
         if a.shape == (k, n) or (k == 1 and a.shape == (n,)):
-            out = np.full((k, ny, nz), np.nan)
-            out[:, self.section.mask] = a.reshape(k, n)
-            return out
+            out = np.full((k, ny * nz), np.nan)
+            out[:, self._inside] = a.reshape(k, n)   # row-major over the mask, as Section.nodes()
+            return out.reshape(k, ny, nz)
         if k == 1 and a.shape == (ny, nz):
             return a[None]
         raise BadInput(f"field {name!r} has shape {a.shape}; expected (K, n) = ({k}, {n}) node values or "
