@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, outdir, runtime
+from .errors import BadInput
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import Scenario
 from .section import Section
@@ -110,7 +111,11 @@ def run_case(section: Section, params: ModelParams | Sequence[ModelParams], scen
     members = list(params) if isinstance(params, (list, tuple)) else [params]
     out = Path(out_dir)
     nc_path = out / "result.nc"
-    sim = Simulation(section, members, scenario, labels=labels, fbm_cap=fbm_cap)
+    try:
+        sim = Simulation(section, members, scenario, labels=labels, fbm_cap=fbm_cap)
+    except np.linalg.LinAlgError as e:   # parameters inside their ranges can still make the stiffness singular
+        raise BadInput(f"the [micro] stiffness values give a singular bone matrix stiffness ({e}); give a positive "
+                       "definite stiffness (the paper's values are the defaults)") from None
     if runtime_info is None and runtime.is_initialised():
         runtime_info = runtime.current().to_dict()
     fingerprint = run_fingerprint(section, members, scenario, sim.labels, fbm_cap, runtime_info)

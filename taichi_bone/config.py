@@ -254,7 +254,28 @@ def validate_scenario(table: dict) -> dict:
     t.setdefault("name", "custom")
     if "duration_days" not in t:
         raise BadInput("the [scenario] table needs duration_days (the simulated time in days)")
+    _check_scenario_types(t)
     return Scenario.from_dict(t).to_dict()
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_scenario_types(t: dict) -> None:
+    """The value types of the known [scenario] keys (their values and ranges are the Scenario's to check)."""
+    for key in ("name", "description"):
+        if key in t and not isinstance(t[key], str):
+            raise BadInput(f"[scenario] {key} must be a string, got {t[key]!r}; quote it in TOML")
+    for key in ("duration_days", "output_every_days"):
+        if key in t and not _is_number(t[key]):
+            raise BadInput(f"[scenario] {key} must be a number of days, got {t[key]!r}")
+    for key in ("PTH_pM", "load_factor"):
+        if key in t and not (isinstance(t[key], (list, tuple)) and all(
+                isinstance(p, (list, tuple)) and len(p) == 2 and _is_number(p[0])
+                and (_is_number(p[1]) or isinstance(p[1], str)) for p in t[key])):
+            raise BadInput(f"[scenario] {key} must be a list of [t_start_day, value] pairs, e.g. [[0, 2.954]], "
+                           f"got {t[key]!r}")
 
 
 def _read_file(file) -> dict:

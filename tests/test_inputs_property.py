@@ -7,6 +7,7 @@ example costs a fraction of a second; the example counts are bounded for the def
 """
 import json
 import math
+import os
 import tempfile
 from dataclasses import fields
 from pathlib import Path
@@ -21,9 +22,17 @@ from taichi_bone.params import SECTION_CLASSES
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
-FEW = settings(max_examples=12, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-MANY = settings(max_examples=30, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.function_scoped_fixture])
+#: ``TAICHI_BONE_EXAMPLES=500 pytest tests/test_inputs_property.py`` hunts longer, at random; the default tier draws
+#: a bounded, fixed set of examples (the same on every machine)
+_HUNT = os.environ.get("TAICHI_BONE_EXAMPLES")
+
+
+def _settings(n: int):
+    return settings(max_examples=int(_HUNT or n), derandomize=_HUNT is None, deadline=None, database=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+FEW, MANY = _settings(12), _settings(30)
 
 KEYS = [f"{r.section}.{r.key}" for r in config.describe_keys()]
 #: keys of the model sections with a numeric value, and their declared ranges
@@ -190,3 +199,13 @@ def test_fbm_grids(grid, spacing, tmp_path, capsys):
         if rc == 0:
             s = json.loads((out / "summary.json").read_text())
             assert all(math.isfinite(v) for v in s["relative_area_change_final"] + s["bone_area_final_mm2"])
+
+
+@pytest.mark.parametrize("item", ["scenario.duration_days=true", "scenario.name=1", "scenario.PTH_pM=[['a', 1]]",
+                                  "scenario.load_factor=3"])
+def test_scenario_values_of_the_wrong_type(item, capsys):
+    assert _outcome(["config", "--set", "scenario.duration_days=30", "--set", item], capsys) == 2
+
+
+def test_a_singular_stiffness_is_refused(tiny_scan, capsys):
+    assert _run(capsys, tiny_scan, "disuse", "--set", "micro.mandel_shear_23_GPa=2.2250738585072014e-308") == 2
