@@ -277,6 +277,7 @@ def test_external_kill_9_at_a_random_interval_then_resume(tmp_path):
         while proc.poll() is None:
             try:
                 with netCDF4.Dataset(cut / "result.nc") as ds:
+                    ds.set_auto_mask(False)
                     if int(np.isfinite(ds["time_day"][:]).sum()) >= at:
                         break
             except (OSError, RuntimeError, IndexError):
