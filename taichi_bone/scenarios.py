@@ -18,6 +18,9 @@ from .units import DAYS_PER_YEAR
 
 PTH_SYMBOLS = ("normal", "osteoporosis")
 
+#: shortest scenario (day): the simulation's event times are resolved to 1e-9 day
+MIN_DURATION_DAYS = 1e-6
+
 
 def _check_schedule(name: str, pieces, numeric_ok=True, symbols=()) -> tuple:
     if not pieces:
@@ -78,8 +81,9 @@ class Scenario:
     description: str = ""
 
     def __post_init__(self):
-        if not (math.isfinite(self.duration_days) and self.duration_days > 0):
-            raise BadInput(f"scenario duration must be a positive number of days, got {self.duration_days!r}")
+        if not (math.isfinite(self.duration_days) and self.duration_days >= MIN_DURATION_DAYS):
+            raise BadInput(f"scenario duration must be a positive number of days (at least {MIN_DURATION_DAYS:g}), "
+                           f"got {self.duration_days!r}")
         if not (math.isfinite(self.output_every_days) and self.output_every_days > 0):
             raise BadInput(f"output_every_days must be positive, got {self.output_every_days!r}")
         object.__setattr__(self, "PTH_pM", _check_schedule("PTH_pM", self.PTH_pM, symbols=PTH_SYMBOLS))

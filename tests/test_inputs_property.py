@@ -209,3 +209,8 @@ def test_scenario_values_of_the_wrong_type(item, capsys):
 
 def test_a_singular_stiffness_is_refused(tiny_scan, capsys):
     assert _run(capsys, tiny_scan, "disuse", "--set", "micro.mandel_shear_23_GPa=2.2250738585072014e-308") == 2
+
+
+def test_a_scenario_shorter_than_the_time_resolution_is_refused(tiny_scan, capsys):
+    assert _run(capsys, tiny_scan, "baseline", "--years", "1e-12") == 2
+    assert _outcome(["config", "--set", "scenario.duration_days=1e-9"], capsys) == 2

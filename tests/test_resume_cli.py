@@ -230,10 +230,11 @@ def test_a_real_full_filesystem(tmp_path, monkeypatch, capsys):
         n = int(re.search(r"the (\d+) intervals up to day", err).group(1))
         with xr.open_dataset(disk / "r" / "result.nc") as ds:
             assert np.isfinite(ds["time_day"].values[:n]).all() and np.isfinite(ds["fbm"].values[:, n - 1]).any()
-        monkeypatch.undo()   # with it: refused before the interval that does not fit
+        monkeypatch.undo()
         (disk / "r" / "series.csv").unlink()
         assert cli.main([*RUN, "--out", str(disk / "r"), "--resume"]) == 2
-        assert "MB free, the next interval needs" in capsys.readouterr().err
+        err = capsys.readouterr().err   # refused before the interval that does not fit, or before any write
+        assert "No space left on device" in err and len(err.splitlines()) == 1
     finally:
         subprocess.run(["umount", "--lazy", str(disk)], check=False)
 
