@@ -145,7 +145,8 @@ class RunResult:
 
 def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: float | None = None,  # noqa: A002
         spacing_mm: float | None = None, out=None, pictures: bool = False, progress: bool = False,
-        fbm_cap: float | None = None, labels: Sequence[str] | None = None, **run_options) -> RunResult:
+        fbm_cap: float | None = None, labels: Sequence[str] | None = None, resume: bool = False,
+        overwrite: bool = False, **run_options) -> RunResult:
     """Run a scenario and return its results, as ``taichi-bone run`` does.
 
     Args:
@@ -164,6 +165,8 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
         progress: show a progress bar.
         fbm_cap: cap on the initial fbm (sensitivity run), as ``--fbm-cap``.
         labels: one label per ensemble member.
+        resume: continue the interrupted run in ``out`` (refused when ``out`` holds another configuration's).
+        overwrite: replace the result in ``out``; without it (or ``resume``) a folder holding a result is refused.
         run_options: other ``[run]`` keys (e.g. ``preset="consistent"``).
 
     Returns:
@@ -185,7 +188,7 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
     def _run(folder: Path) -> RunResult:
         summary = run_case(section, members if len(members) > 1 else members[0], scen, folder, labels=labels,
                            fbm_cap=_fbm_cap(cfg), progress=progress, dumps=pictures, config_toml=saved,
-                           runtime_info=info.to_dict())
+                           runtime_info=info.to_dict(), resume=resume, overwrite=overwrite)
         with xr.open_dataset(folder / "result.nc") as ds:
             # the model-frame coordinates as the dimensions' indexes, so that plots and .sel work in mm and days
             ds = ds.load().assign_coords(time=ds["time_day"], y=ds["y_mm"], z=ds["z_mm"])
