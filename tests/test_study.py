@@ -234,6 +234,7 @@ def test_fields_only_for_runs_that_ask(tmp_path):
 def test_multithreaded_workers_are_refused(tmp_path):
     """Taichi is not thread-safe: a cluster whose worker runs two threads is refused before anything is written."""
     from distributed import Client, LocalCluster
+
     from taichi_bone.errors import BadInput
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as c, \
             Client(c) as client:
