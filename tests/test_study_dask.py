@@ -122,10 +122,11 @@ def test_killed_study_resumes_to_the_same_table(reference, tmp_path):
     assert json.loads((out / "summary.json").read_text())["ran_now"] == 12 - done
 
 
-def test_bench_study_quick_measures_both_executors():
-    from taichi_bone.study.benchmark import bench_study
-    rows = {r["name"]: r for r in bench_study(quick=True, n_runs=8, chunk=4)}
-    assert set(rows) == {"study_runs_per_s_one_process", "study_overhead_one_process",
-                         "study_runs_per_s_local_cluster", "study_overhead_per_task", "study_parallel_efficiency"}
-    assert rows["study_runs_per_s_local_cluster"]["workers"] >= 1
-    assert all(r["value"] > 0 for r in rows.values())
+def test_study_benchmark_group_quick_measures_both_executors():
+    from taichi_bone.bench.common import Context, runtime_env
+    from taichi_bone.bench.groups.study import study
+    ctx = Context(env=runtime_env(), commit="test", quick=True, group="study")
+    rows, s = study(ctx, n_runs=8, chunk=4)
+    assert [r["metric"] for r in rows] == ["throughput", "throughput", "efficiency"]
+    assert s["workers"] >= 1 and s["runs_per_s_one"] > 0 and s["runs_per_s_cluster"] > 0
+    assert all(r["value"] > 0 for r in rows)
