@@ -9,7 +9,7 @@ From Python::
     cal = tb.calibrate("pth")                                   # the paper's P_PTH^OP calibration
     sim = tb.Simulation(tb.bundled_section("young"), [tb.preset("paper")], tb.osteoporosis(40.0))
 
-The API: :func:`run`, :func:`calibrate`, :func:`configure` (the layered configuration), :func:`init`
+The API: :func:`run`, :func:`calibrate`, :func:`run_study` (studies of many runs on Dask), :func:`configure` (the layered configuration), :func:`init`
 (Taichi's backend and precision; done for you on first use, CPU float64), :func:`preset` and
 :class:`ModelParams` (parameters), :class:`Scenario` with :func:`baseline`, :func:`osteoporosis`,
 :func:`disuse`, :func:`load_scenario`, :class:`Section` with :func:`bundled_section`, :func:`load_section`,
@@ -29,7 +29,7 @@ PAPER_CITATION = (
 #: The public API: ``import taichi_bone as tb`` gives these names (loaded on first use, so that importing the
 #: package stays light).
 _API = {
-    "run": "api", "calibrate": "api", "configure": "api", "RunResult": "api",
+    "run": "api", "calibrate": "api", "run_study": "api", "configure": "api", "RunResult": "api", "StudyResult": "api",
     "init": "runtime",
     "preset": "params", "ModelParams": "params", "PRESETS": "params",
     "Scenario": "scenarios", "baseline": "scenarios", "osteoporosis": "scenarios", "disuse": "scenarios",

@@ -27,7 +27,8 @@ import numpy as np
 from .errors import BadInput
 from .params import ModelParams
 
-__all__ = ["RunResult", "configure", "resolve_scenario", "resolve_section", "run", "calibrate"]
+__all__ = ["RunResult", "StudyResult", "calibrate", "configure", "resolve_scenario", "resolve_section", "run",
+           "run_study"]
 
 #: what ``calibrate`` fits, and where the fitted value goes in the parameters
 CALIBRATIONS = {"pth": ("hormones", "PTH_osteoporosis_pM"),
@@ -234,3 +235,70 @@ def calibrate(what: str = "pth", *, config=None, set=None, params: ModelParams |
     sec, key = CALIBRATIONS[what]
     r.params = base.with_values(**{sec: {key: r.fitted}})
     return r
+
+
+@dataclass
+class StudyResult:
+    """What :func:`run_study` returns: the summary, the table of runs and the sensitivity indices.
+
+    Attributes:
+        summary: the study's ``summary.json`` content (counts, timings, files).
+        runs: ``runs.nc`` as an :class:`xarray.Dataset` with one row per run (dimension ``run``): the sampled
+            parameters and every output, loaded into memory.
+        sensitivity: the rows of ``sensitivity.csv`` (output, parameter, indices with confidence intervals) for
+            a SALib design, else ``None``.
+        out: the study's result folder.
+    """
+
+    summary: dict
+    runs: Any
+    sensitivity: list[dict] | None
+    out: Path
+
+    def __repr__(self) -> str:
+        s = self.summary
+        return (f"StudyResult(runs={s['runs']}, finished={s['finished']}, failed={s['failed']}, "
+                f"out={str(self.out)!r})")
+
+
+def run_study(file, out, *, set=None, scheduler: str | None = None, workers: int | None = None,  # noqa: A002
+          threads_per_worker: int | None = None, chunk: int | None = None, resume: bool = False,
+          overwrite: bool = False, progress: bool = False) -> StudyResult:
+    """Run a study of many runs on Dask, as ``taichi-bone study FILE.toml --out DIR`` does (docs/studies.md).
+
+    Args:
+        file: a study TOML file, or a bundled study's name (``"osteoporosis-gsa"``, ``"cohort"``).
+        out: the result folder (finished chunks are kept as they finish; ``resume=True`` continues).
+        set: overrides of the study's base case ``{"section.key": value}``.
+        scheduler: address of an existing Dask scheduler (``"tcp://host:8786"``); default a LocalCluster.
+        workers: LocalCluster worker processes (0: run in this process, without Dask).
+        threads_per_worker: Taichi CPU threads per worker (default 1).
+        chunk: ensemble members per task (default the study file's).
+        resume, overwrite: continue or replace the study already in ``out``.
+        progress: show a progress bar over runs with the remaining time.
+
+    Returns:
+        A :class:`StudyResult`.
+    """
+    import csv
+
+    import xarray as xr
+
+    from .study import load_study, study_file
+    from .study import run_study as run_loaded
+    path = study_file(file)
+    if path is None:
+        raise BadInput(f"no study file {str(file)!r}; give a study .toml file or a bundled study name "
+                       "('osteoporosis-gsa', 'cohort')")
+    spec = load_study(path, sets=_set_strings(set))
+    summary = run_loaded(spec, out, scheduler=scheduler, workers=workers,
+                         threads_per_worker=threads_per_worker, chunk=chunk, resume=resume, overwrite=overwrite,
+                         progress=progress)
+    out = Path(out)
+    with xr.open_dataset(out / "runs.nc") as ds:
+        runs = ds.load()
+    sens = None
+    if (out / "sensitivity.csv").is_file():
+        with open(out / "sensitivity.csv", newline="") as f:
+            sens = list(csv.DictReader(f))
+    return StudyResult(summary=summary, runs=runs, sensitivity=sens, out=out)

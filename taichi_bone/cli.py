@@ -171,18 +171,6 @@ def cmd_calibrate(args):
     return 0
 
 
-def _study_file(which: str) -> Path | None:
-    """The study file named on the command line: a path, or a bundled study (assets/studies/NAME.toml)."""
-    from . import assets
-    p = Path(which)
-    if p.is_file():
-        return p
-    bundled = Path(assets.__file__).parent / "studies" / f"{which}.toml"
-    if bundled.is_file():
-        return bundled
-    return None
-
-
 def cmd_run_study_file(args, path: Path):
     """``taichi-bone study FILE.toml``: a study of many runs on Dask (docs/studies.md)."""
     from . import study
@@ -211,7 +199,8 @@ def cmd_run_study_file(args, path: Path):
 def cmd_study(args):
     from . import studies
     if args.which not in ("dt-mech", "stimulus"):
-        path = _study_file(args.which)
+        from .study import study_file
+        path = study_file(args.which)
         if path is None:
             from .errors import BadInput
             raise BadInput(f"no study file {args.which!r}; give dt-mech, stimulus, a study .toml file or a bundled "

@@ -10,7 +10,7 @@ docs/studies.md describes the study file, the command ``taichi-bone study FILE.t
 from .design import Design, Factor, parse_design
 from .outputs import OUTPUTS, cortical_depth, site_analysis
 from .runner import run_study
-from .spec import Study, load_study
+from .spec import Study, load_study, study_file
 
 __all__ = ["OUTPUTS", "Design", "Factor", "Study", "cortical_depth", "load_study", "parse_design", "run_study",
-           "site_analysis"]
+           "site_analysis", "study_file"]

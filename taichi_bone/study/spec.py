@@ -202,6 +202,16 @@ def _check_factor_ranges(design: Design, base_text: str, sets) -> None:
                 raise BadInput(f"[vary] {f.key} = {text}: {exc}") from None
 
 
+def study_file(which) -> Path | None:
+    """A study file by path, or a bundled study by name (``osteoporosis-gsa``, ``cohort``); None when neither."""
+    from .. import assets
+    p = Path(which)
+    if p.is_file():
+        return p
+    bundled = Path(assets.__file__).parent / "studies" / f"{which}.toml"
+    return bundled if bundled.is_file() else None
+
+
 def load_study(path=None, sets=(), *, text: str | None = None) -> Study:
     """Read, resolve and check a study file.
 
