@@ -1,4 +1,4 @@
 """Bundled example scans: seeded synthetic microradiographs (young, elderly) at 14 um with JSON sidecars.
 
-Made by ``scripts/make_assets.py`` (the package's generator, SCAN_RECIPE); a test regenerates them bit for bit.
+Made by ``scripts/make_assets.py`` (the package's generator, docs/scans.md); a test regenerates them bit for bit.
 """

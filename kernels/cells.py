@@ -1,12 +1,12 @@
 """Taichi kernels of the bone cell population model with geometric feedback: the EQUATIONS (paper §2.2-2.4,
-App. A-B; MODEL_SPEC §2-§5). The integration schemes that advance them are in :mod:`taichi_bone.kernels.schemes`.
+App. A-B; docs/model.md §2-§5). The integration schemes that advance them are in :mod:`taichi_bone.kernels.schemes`.
 NumPy twin: :mod:`taichi_bone.cells`.
 
 Each RVE reads its packed parameter row ``params[member[i], :]`` once, in :func:`load_consts` (the one place that
 unpacks the row by name; layout ``taichi_bone.cells.PACK_FIELDS``), into per-RVE constants kept in registers. On
 them: the production P ≥ 0 and destruction D ≥ 0 of every state variable (:func:`prod_dest`, eqs. dOCpdt-dOBadt
 and the fbm equation with s_f), the closed-form calibrated sources OCu/OBu at the clipped fbm (:func:`sources`,
-MODEL_SPEC §5.3), the right-hand side of the clipped dynamics (:func:`rhs`) and its Jacobian (:func:`jacobian`).
+docs/model.md §5.3), the right-hand side of the clipped dynamics (:func:`rhs`) and its Jacobian (:func:`jacobian`).
 """
 import taichi as ti
 from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
@@ -41,19 +41,19 @@ Consts = ti.types.struct(
 
 @ti.func
 def pi_act(x):
-    """Activator function π_act(x) = x/(1+x) (MODEL_SPEC §1)."""
+    """Activator function π_act(x) = x/(1+x) (docs/model.md §1)."""
     return x / (1.0 + x)
 
 
 @ti.func
 def pi_rep(x):
-    """Repressor function π_rep(x) = 1/(1+x) (MODEL_SPEC §1)."""
+    """Repressor function π_rep(x) = 1/(1+x) (docs/model.md §1)."""
     return 1.0 / (1.0 + x)
 
 
 @ti.func
 def load_consts(params: ti.template(), m, mu):
-    """Per-RVE constants from packed row ``m`` and stimulus μ (MODEL_SPEC §2, §9)."""
+    """Per-RVE constants from packed row ``m`` and stimulus μ (docs/model.md §2, §9)."""
     PTH = params[m, C.I_PTH]
     PTHn = params[m, C.I_PTH_NORMAL]
     bR = params[m, C.I_BETA_RANKL]
@@ -98,7 +98,7 @@ def load_rve(state: ti.template(), mu: ti.template(), member: ti.template(), par
 
 @ti.func
 def chi_dome(f, c):
-    """χ_BV(f) [1/day] for f in [0, 1] (MODEL_SPEC §5.2 beta dome, §5.4 power dome); 0 at f = 0 and 1."""
+    """χ_BV(f) [1/day] for f in [0, 1] (docs/model.md §5.2 beta dome, §5.4 power dome); 0 at f = 0 and 1."""
     chi = 0.0
     if f > 0.0 and f < 1.0:
         if c.dcode == 0.0:
@@ -114,7 +114,7 @@ def chi_dome(f, c):
 
 @ti.func
 def sources(f, c):
-    """Closed-form calibrated sources (MODEL_SPEC §5.3) at fbm f (clipped):
+    """Closed-form calibrated sources (docs/model.md §5.3) at fbm f (clipped):
     Q_OC = D_OCu·π_act(MCSF/k)·OCu(f), Q_OB = D_OBu·OBu(f) [pM/day].
 
     Same algebra as ``taichi_bone.cells.closed_form_steady_state`` rearranged to four divisions:
@@ -147,7 +147,7 @@ def sources(f, c):
 
 @ti.func
 def prod_dest_sources(y, c):
-    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (MODEL_SPEC §2-§4, §11), and the
+    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (docs/model.md §2-§4, §11), and the
     sources Q_OC, Q_OB at the clipped fbm."""
     OCp = y[0]
     OCa = y[1]
@@ -175,14 +175,14 @@ def prod_dest_sources(y, c):
 
 @ti.func
 def prod_dest(y, c):
-    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (MODEL_SPEC §2-§4, §11)."""
+    """Production P ≥ 0 and destruction D ≥ 0 of [OCp, OCa, OBp, OBa, fbm] (docs/model.md §2-§4, §11)."""
     P, D, _, _ = prod_dest_sources(y, c)
     return P, D
 
 
 @ti.func
 def jacobian(y, c, q_oc, q_ob):
-    """∂(P − D)/∂y (5×5) of :func:`prod_dest` at state y (MODEL_SPEC §2-§4): analytic in the four cell
+    """∂(P − D)/∂y (5×5) of :func:`prod_dest` at state y (docs/model.md §2-§4): analytic in the four cell
     columns; the fbm column (through the closed-form sources Q_OC, Q_OB of §5.3) by a one-sided difference.
     ``q_oc, q_ob``: the sources at the clipped fbm of y (from :func:`prod_dest_sources`). Row and column of
     fbm are 0 where fbm is pinned to a bound (:func:`fbm_pinned`)."""
@@ -267,7 +267,7 @@ def net_rate(P, D, y, c):
 
 @ti.func
 def rhs(y, c):
-    """d y/dt (MODEL_SPEC §2-§4) as the adaptive scheme sees it (:func:`net_rate`)."""
+    """d y/dt (docs/model.md §2-§4) as the adaptive scheme sees it (:func:`net_rate`)."""
     P, D = prod_dest(y, c)
     return net_rate(P, D, y, c)
 

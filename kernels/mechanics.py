@@ -1,6 +1,6 @@
-"""Taichi kernels of the mechanical chain: per-node Mori-Tanaka homogenisation (MODEL_SPEC §7; paper §2.1,
+"""Taichi kernels of the mechanical chain: per-node Mori-Tanaka homogenisation (docs/model.md §7; paper §2.1,
 eqs. cmacro, micro-sed), deterministic section integrals of generalised beam theory and the strain and
-strain-energy field (MODEL_SPEC §8; paper App. C, eqs. Bernoulli, macro-sed, micro-sed).
+strain-energy field (docs/model.md §8; paper App. C, eqs. Bernoulli, macro-sed, micro-sed).
 
 NumPy twins: :func:`taichi_bone.micromechanics.mori_tanaka` (homogenisation) and
 :func:`taichi_bone.beam.solve_beam_numpy` (reductions, strain and SED field).
@@ -89,7 +89,7 @@ def _load_block(blocks: ti.template(), b: ti.i32) -> mat3:
 
 @ti.func
 def _mori_tanaka(f, blocks: ti.template()):
-    """First Mandel column of C_tissue and the SED coefficient W at bone fraction f (MODEL_SPEC §7)."""
+    """First Mandel column of C_tissue and the SED coefficient W at bone fraction f (docs/model.md §7)."""
     c_bm = _load_block(blocks, 0)
     c_vas = _load_block(blocks, 1)
     P = _load_block(blocks, 2)
@@ -107,7 +107,7 @@ def _mori_tanaka(f, blocks: ti.template()):
 def homogenise(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
                blocks: ti.types.ndarray(dtype=ti.f64, ndim=3),
                out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
-    """Mori-Tanaka tissue stiffness and bone-matrix SED coefficient per node (MODEL_SPEC §7).
+    """Mori-Tanaka tissue stiffness and bone-matrix SED coefficient per node (docs/model.md §7).
 
     Args:
         fbm: (K, n) bone volume fraction in [0, 1].
@@ -155,7 +155,7 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
                     dA: ti.f64,
                     partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
                     out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
-    """Modulus-weighted section moments about a per-member origin (MODEL_SPEC §8 steps 1-2).
+    """Modulus-weighted section moments about a per-member origin (docs/model.md §8 steps 1-2).
 
     With ``y' = y − origin[k, 0]`` and ``z' = z − origin[k, 1]``, writes
     ``out[k] = ΔA·(Σ E, Σ E y', Σ E z', Σ E y'², Σ E z'², Σ E y' z')``, i.e. EA, the first moments and
@@ -179,7 +179,7 @@ def section_moments(E: ti.types.ndarray(dtype=ti.f64, ndim=2),
 
 @ti.func
 def _strain_fields(C1111, W, y, z, sect: ti.template(), k):
-    """ε_xx, σ_xx, Ψ_tissue, Ψ_micro at one node of member k (MODEL_SPEC §8 step 4, §7)."""
+    """ε_xx, σ_xx, Ψ_tissue, Ψ_micro at one node of member k (docs/model.md §8 step 4, §7)."""
     S = ti.static(SectRow.solution)
     eps1, kappa2, kappa3, y_nc, z_nc = sect[k, S, 0], sect[k, S, 1], sect[k, S, 2], sect[k, S, 3], sect[k, S, 4]
     eps = eps1 - kappa3 * (y - y_nc) + kappa2 * (z - z_nc)    # [P eq. Bernoulli]
@@ -197,7 +197,7 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
                partial: ti.types.ndarray(dtype=ti.f64, ndim=3),
                nodes: ti.types.ndarray(dtype=ti.f64, ndim=3),
                sect: ti.types.ndarray(dtype=ti.f64, ndim=3)):
-    """The beam solve of MODEL_SPEC §8 in one launch: :func:`homogenise`, :func:`section_moments` about the
+    """The beam solve of docs/model.md §8 in one launch: :func:`homogenise`, :func:`section_moments` about the
     origin and about the normal-force centre ``(m0[1]/m0[0], m0[2]/m0[0])``, the 3x3 system and the strain and
     strain-energy field. NumPy twin: :func:`taichi_bone.beam.solve_beam_numpy`.
 
@@ -232,7 +232,7 @@ def beam_solve(fbm: ti.types.ndarray(dtype=ti.f64, ndim=2),
         m2 = _add_chunks(partial, k, dA)
         for q in ti.static(range(N_MOMENTS)):
             sect[k, SectRow.m2, q] = m2[q]
-        # ε₁ = N/EA;  [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]  (MODEL_SPEC §8 step 3; twin: beam._solve_system)
+        # ε₁ = N/EA;  [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]  (docs/model.md §8 step 3; twin: beam._solve_system)
         EA = sect[k, SectRow.m0, 0]
         H_yy, H_zz, H_yz = m2[3], m2[4], m2[5]
         det = H_zz * H_yy - H_yz * H_yz

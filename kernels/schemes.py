@@ -1,12 +1,12 @@
 """Taichi kernels of the integration SCHEMES that advance the cell equations of :mod:`taichi_bone.kernels.cells`
-with μ frozen per RVE (MODEL_SPEC §9, §11). The registry :data:`taichi_bone.schemes.SCHEMES` names them, their
+with μ frozen per RVE (docs/model.md §9, §11). The registry :data:`taichi_bone.schemes.SCHEMES` names them, their
 codes, orders and kinds; NumPy twin: :func:`taichi_bone.integrators.advance_numpy`.
 
 One launch moves every RVE through a whole interval: the loop over RVEs is parallel, the steps run inside each RVE
 with the state and the per-RVE constants in registers.
 
 * Fixed-substep schemes, kernel :func:`advance` (``nsteps`` substeps of ``dt``; the scheme is a compile-time
-  constant): ``mprk22``, the second-order Patankar-type two-stage scheme of MODEL_SPEC §11 (production explicit,
+  constant): ``mprk22``, the second-order Patankar-type two-stage scheme of docs/model.md §11 (production explicit,
   destruction weighted by ``y_new/y_stage``: positive, unconditionally stable for the loss terms); ``rk4``, classical
   explicit RK4 (cross-check); ``si_euler``, first-order linearly implicit Euler (comparison only).
 * Adaptive scheme ``ros4``, kernel :func:`advance_adaptive`: the L-stable fourth-order Rosenbrock method with an
@@ -29,7 +29,7 @@ MPRK22, RK4 = SCHEMES["mprk22"].code, SCHEMES["rk4"].code
 FLAG_NONFINITE = 1
 FLAG_NEGATIVE = 2
 FLAG_STIFF = 4
-#: |R(z)| <= 1 on the negative real axis for z >= -2.785 (classical RK4; MODEL_SPEC §11: 2.78/7.75 = 0.36 day)
+#: |R(z)| <= 1 on the negative real axis for z >= -2.785 (classical RK4; docs/model.md §11: 2.78/7.75 = 0.36 day)
 RK4_REAL_STABILITY = 2.785
 #: an RK4 cell density below -RK4_NEG_REL·(old value) - RK4_NEG_ABS is an overshoot, not round-off
 RK4_NEG_REL = 1e-6
@@ -95,7 +95,7 @@ def finite(y):
 
 @ti.func
 def clip_state(y):
-    """Clip fbm to [0, 1] and the cells to >= 0 after a substep (MODEL_SPEC §4)."""
+    """Clip fbm to [0, 1] and the cells to >= 0 after a substep (docs/model.md §4)."""
     out = y
     for j in ti.static(range(4)):
         out[j] = ti.max(y[j], 0.0)
@@ -106,7 +106,7 @@ def clip_state(y):
 @ti.func
 def patankar(num, dloss, w, floor):
     """``num / (1 + dloss/w')`` = ``num·w'/(w' + dloss)`` with ``w' = max(w, floor)``, element-wise
-    (the Patankar weight of MODEL_SPEC §11)."""
+    (the Patankar weight of docs/model.md §11)."""
     out = vec5(0.0)
     for j in ti.static(range(5)):
         wj = ti.max(w[j], floor)
@@ -120,7 +120,7 @@ def substep(y, c, dt, scheme: ti.template()):
     """One substep of the chosen scheme; returns (new state before clipping, reason bits)."""
     reason = 0
     ynew = y
-    if ti.static(scheme == MPRK22):  # MODEL_SPEC §11
+    if ti.static(scheme == MPRK22):  # docs/model.md §11
         P0, D0 = prod_dest(y, c)
         y1 = patankar(y + dt * P0, dt * D0, y, c.floor)
         P1, D1 = prod_dest(y1, c)

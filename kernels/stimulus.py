@@ -1,5 +1,5 @@
 """Taichi versions of the mechanical stimulus and its coupling (paper eqs. (mech-stimulus),
-(kappa_eq), (proliferation_eq); MODEL_SPEC §9). NumPy twins: :mod:`taichi_bone.stimulus`.
+(kappa_eq), (proliferation_eq); docs/model.md §9). NumPy twins: :mod:`taichi_bone.stimulus`.
 
 The ``ti.func`` helpers are used inside the cell kernels (:mod:`taichi_bone.kernels.cells`);
 :func:`mu_kernel` evaluates μ over a whole array of RVEs.

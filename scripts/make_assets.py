@@ -1,4 +1,4 @@
-"""Regenerate the bundled example scans assets/<preset>.png (+ .json sidecar) (SCAN_RECIPE §6.2).
+"""Regenerate the bundled example scans assets/<preset>.png (+ .json sidecar) (docs/scans.md §6.2).
 
 Usage: python scripts/make_assets.py [--pixel-um 14] [--out assets] [--presets young elderly]
 """

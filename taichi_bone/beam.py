@@ -1,7 +1,7 @@
 """Generalised beam theory for the inhomogeneous mid-shaft section: from fbm to tissue strain and strain
-energy densities (paper §2.1 eq. Bernoulli, App. C; MODEL_SPEC §8, with its corrected App. C system).
+energy densities (paper §2.1 eq. Bernoulli, App. C; docs/model.md §8, with its corrected App. C system).
 
-Per mechanics update (MODEL_SPEC §8):
+Per mechanics update (docs/model.md §8):
 
 1. ``E_i = C1111(fbm_i)`` (Mori-Tanaka, §7) in Pa; ``EA = Σ E ΔA``; normal-force centre
    ``y_NC = Σ E ȳ ΔA / EA``, ``z_NC = Σ E z̄ ΔA / EA`` in the fixed frame; ``y = ȳ − y_NC``, ``z = z̄ − z_NC``.
@@ -207,14 +207,14 @@ def check_section_constants(m0, m2) -> None:
 
 
 def _solve_system(m0, m2, N, M_y, M_z):
-    """Section constants -> (ε₁, κ₂, κ₃) (MODEL_SPEC §8 step 3), NumPy (the kernel's twin is in
+    """Section constants -> (ε₁, κ₂, κ₃) (docs/model.md §8 step 3), NumPy (the kernel's twin is in
     :func:`taichi_bone.kernels.mechanics.beam_solve`)."""
     check_section_constants(m0, m2)
     EA = m0[:, 0]
     H_yy, H_zz, H_yz = m2[:, 3], m2[:, 4], m2[:, 5]
     det = H_zz * H_yy - H_yz * H_yz
     eps1 = N / EA                                            # ε₁ = N/EA
-    # [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]   (MODEL_SPEC §8, corrected App. C)
+    # [M_y, M_z] = [[H_zz, −H_yz], [−H_yz, H_yy]]·[κ₂, κ₃]   (docs/model.md §8, corrected App. C)
     kappa2 = (H_yy * M_y + H_yz * M_z) / det
     kappa3 = (H_yz * M_y + H_zz * M_z) / det
     return eps1, kappa2, kappa3
@@ -233,7 +233,7 @@ def _assemble(m0, m2, nc_m, loads, curv, C1111, W, fields) -> BeamBatch:
 
 
 class BeamSolver:
-    """The beam solve of K fbm fields on one fixed node list, on the Taichi kernels (MODEL_SPEC §7-§8).
+    """The beam solve of K fbm fields on one fixed node list, on the Taichi kernels (docs/model.md §7-§8).
 
     The node coordinates, area element, micromechanics and loads are checked and converted once, and the kernel's
     buffers are allocated once: the simulation keeps one solver per ensemble member and calls :meth:`solve` at
@@ -318,7 +318,7 @@ def solve_beam_batch(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsPara
 
 def solve_beam(fbm, y_mm, z_mm, area_mm2: float, micro: MicromechanicsParams, loads: LoadParams,
                load_factor: float = 1.0) -> BeamSolution:
-    """Beam solve of one section on the Taichi kernels (MODEL_SPEC §7-§8).
+    """Beam solve of one section on the Taichi kernels (docs/model.md §7-§8).
 
     Args:
         fbm: (n,) bone volume fraction of the nodes inside the section, in [0, 1].

@@ -1,4 +1,4 @@
-"""Calibrations of the deregulations (paper §2.7 "Model calibration"; MODEL_SPEC §10.1-§10.3).
+"""Calibrations of the deregulations (paper §2.7 "Model calibration"; docs/model.md §10.1-§10.3).
 
 * P_PTH^OP such that the total bone area falls by 1 % over the first year, without mechanical
   feedback (κ = λ = 0).
@@ -132,7 +132,7 @@ def calibrate_pth(section: Section, params: ModelParams, target_loss: float = 0.
                   search_excess_pM: Sequence[float] = (1e-3, 300.0), fbm_cap: float | None = None
                   ) -> CalibrationResult:
     """Fit P_PTH^OP so that the total bone area falls by ``target_loss`` over ``window_days``,
-    without mechanical feedback (MODEL_SPEC §10.1).
+    without mechanical feedback (docs/model.md §10.1).
 
     Args:
         section: the geometry (the calibration is geometry-dependent).
@@ -164,7 +164,7 @@ def calibrate_kappa(section: Section, params: ModelParams, kind: str = "micro", 
                     method: str = "auto", per_round: int = 6, search_pM_per_day: Sequence[float] = (0.1, 1e7),
                     fbm_cap: float | None = None) -> CalibrationResult:
     """Fit κ of the ``kind`` stimulus so that ``window_days`` at ``load_factor`` loads lose ``target_loss``
-    of the total bone area (MODEL_SPEC §10.1: 1.8 % in 6 months at 0.2 loads)."""
+    of the total bone area (docs/model.md §10.1: 1.8 % in 6 months at 0.2 loads)."""
     coupled = [k.name for k in stimulus.COUPLED]
     if kind not in coupled:
         raise BadInput(f"kappa is calibrated for a stimulus with mechanical feedback ({', '.join(coupled)}), "

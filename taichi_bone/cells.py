@@ -1,13 +1,13 @@
 """Bone cell population model with geometric feedback, in NumPy float64 (the kernels' "NumPy twin").
 
 Paper §2.2-2.4 (eqs. fbm, turnover, dOCpdt-dOBadt, mech-stimulus, kappa_eq, proliferation_eq), App. A
-(signalling at quasi-steady state) and App. B (recalibration); MODEL_SPEC §2-§6.
+(signalling at quasi-steady state) and App. B (recalibration); docs/model.md §2-§6.
 
 State layout everywhere: ``(..., 5) = [OCp, OCa, OBp, OBa, fbm]`` (cells in pM, fbm a fraction).
 
 Equations, each in one place below:
 
-* signalling (MODEL_SPEC §2): :func:`signalling` -- TGFβ with δ, OPG with γ, RANKL with β_mech in the
+* signalling (docs/model.md §2): :func:`signalling` -- TGFβ with δ, OPG with γ, RANKL with β_mech in the
   numerator only;
 * cell ODEs (§3) and the fbm equation with the factor s_f (§4): :func:`production_destruction`
   (split into production P ≥ 0 and destruction D ≥ 0 per variable, as the Patankar schemes need);
@@ -43,7 +43,7 @@ OCP, OCA, OBP, OBA, FBM = range(N_STATE)
 # Packed parameter vector: everything the kernels need, one float64 row per ensemble member.
 # --------------------------------------------------------------------------------------------------
 PACK_FIELDS = (
-    # CellParams (MODEL_SPEC §13), in pM and 1/day
+    # CellParams (docs/model.md §13), in pM and 1/day
     "D_OCu", "D_OCp", "D_OBu", "D_OBp", "P_OBp", "A_OCa", "A_OBa",
     "k_OCa_TGFb", "k_OBu_TGFb", "k_OBp_TGFb", "k_act_PTH", "k_rep_PTH",
     "k_OCp_RANKL", "k_OCu_RANKL", "k_OCu_MCSF", "MCSF", "N_RANK", "N_RANKL",
@@ -84,27 +84,27 @@ _CELL_FIELD_OF = {
 
 
 def pi_act(x):
-    """Activator function π_act(x) = x/(1+x) (MODEL_SPEC §1)."""
+    """Activator function π_act(x) = x/(1+x) (docs/model.md §1)."""
     return x / (1.0 + x)
 
 
 def pi_rep(x):
-    """Repressor function π_rep(x) = 1/(1+x) (MODEL_SPEC §1)."""
+    """Repressor function π_rep(x) = 1/(1+x) (docs/model.md §1)."""
     return 1.0 / (1.0 + x)
 
 
 def converted_rates(bone: BoneParams) -> tuple[float, float]:
-    """kres and kform in 1/(pM·day) from µm³/(cell·day) (MODEL_SPEC §0 item 1, §4)."""
+    """kres and kform in 1/(pM·day) from µm³/(cell·day) (docs/model.md §0 item 1, §4)."""
     return (units.per_cell_rate_to_per_pM_day(bone.kres_um3_per_day),
             units.per_cell_rate_to_per_pM_day(bone.kform_um3_per_day))
 
 
 # --------------------------------------------------------------------------------------------------
-# Appendix B: the old (Buenzli 2012) steady state and the factors β, γ, δ (MODEL_SPEC §6)
+# Appendix B: the old (Buenzli 2012) steady state and the factors β, γ, δ (docs/model.md §6)
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RecalibrationFactors:
-    """Appendix B factors and the reference ("old model") steady state they come from (MODEL_SPEC §6).
+    """Appendix B factors and the reference ("old model") steady state they come from (docs/model.md §6).
 
     Attributes:
         beta: OCa_new/OCa_old at f_cal; gamma: OBa_new/OBa_old; delta: β·kres_new/kres_old (= χ_new/χ_old).
@@ -123,7 +123,7 @@ class RecalibrationFactors:
 
 
 def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -> dict:
-    """Steady state of the reference ("old") model of MODEL_SPEC §6 [E: Buenzli 2012, reconstructed; A].
+    """Steady state of the reference ("old") model of docs/model.md §6 [E: Buenzli 2012, reconstructed; A].
 
     Same ODEs and parameters as §2-3 but OCp fixed at ``OCp_old`` (so RANK = N·OCp_old), a constant OBu pool
     ``OBu_old``, TGFβ = n·kres_old·OCa/D_TGFβ, OPG and RANKL without γ, no mechanics. The system reduces to one
@@ -160,7 +160,7 @@ def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -
 
 
 def recalibration_factors(cells: CellParams, bone: BoneParams, PTH_normal_pM: float) -> RecalibrationFactors:
-    """β, γ, δ of Appendix B computed from their definition at f_cal (MODEL_SPEC §6).
+    """β, γ, δ of Appendix B computed from their definition at f_cal (docs/model.md §6).
 
     ``OCa_new = χ(f_cal)/kres = β·OCa_old``, ``OBa_new = χ(f_cal)/kform = γ·OBa_old``,
     ``δ = β·kres_new/kres_old``. Targets (beta dome, D_RANKL = 10): 0.208403, 2.485340, 5.917473e-3.
@@ -242,30 +242,30 @@ def check_packed(prm: np.ndarray) -> np.ndarray:
 # Model equations (twins of taichi_bone.kernels.cells)
 # --------------------------------------------------------------------------------------------------
 def chi_packed(fbm, prm) -> np.ndarray:
-    """χ_BV(fbm) [1/day] of the dome stored in ``prm`` (MODEL_SPEC §5)."""
+    """χ_BV(fbm) [1/day] of the dome stored in ``prm`` (docs/model.md §5)."""
     p = np.asarray(prm)
     return chi_dome(fbm, p[..., I_DOME_CODE], p[..., I_DOME_A], p[..., I_DOME_AEXP], p[..., I_DOME_BEXP],
                     p[..., I_DOME_CHI_MAX], p[..., I_DOME_Q], p[..., I_DOME_F_PEAK])
 
 
 def _tgfb(OCa, p):
-    # MODEL_SPEC §2 / App. B: TGFβ = (P_ext + n·kres·OCa/δ)/D_TGFβ
+    # docs/model.md §2 / App. B: TGFβ = (P_ext + n·kres·OCa/δ)/D_TGFβ
     return (p[..., I_P_TGFB_EXT] + p[..., I_N_TGFB] * p[..., I_KRES] * OCa / p[..., I_DELTA]) / p[..., I_D_TGFB]
 
 
 def _opg(OBa, PTH, p):
-    # MODEL_SPEC §2 / App. B, eq. (opg) with OBa/γ
+    # docs/model.md §2 / App. B, eq. (opg) with OBa/γ
     x = p[..., I_BETA_OPG] * (OBa / p[..., I_GAMMA]) * pi_rep(PTH / p[..., I_K_REP_PTH])
     return (p[..., I_P_OPG] + x) / (x / p[..., I_OPG_SAT] + p[..., I_D_OPG])
 
 
 def _rankl_bracket(PTH, p):
-    # eq. (RANKL): D_RANKL + β_RANKL/(N_RANKL·π_act(PTH/k_act)); the OBp carrying capacity cancels (MODEL_SPEC §2)
+    # eq. (RANKL): D_RANKL + β_RANKL/(N_RANKL·π_act(PTH/k_act)); the OBp carrying capacity cancels (docs/model.md §2)
     return p[..., I_D_RANKL] + p[..., I_BETA_RANKL] / (p[..., I_N_RANKL] * pi_act(PTH / p[..., I_K_ACT_PTH]))
 
 
 def signalling(state, mu, prm) -> dict:
-    """Signalling molecules at quasi-steady state (paper App. A-B; MODEL_SPEC §2).
+    """Signalling molecules at quasi-steady state (paper App. A-B; docs/model.md §2).
 
     Args:
         state: ``(..., 5)`` [OCp, OCa, OBp, OBa, fbm].
@@ -290,7 +290,7 @@ def signalling(state, mu, prm) -> dict:
 
 
 def closed_form_steady_state(fbm, prm) -> dict:
-    """Calibrated steady state and progenitor pools at fbm, μ = 0, PTH = P_PTH (normal) (MODEL_SPEC §5.3).
+    """Calibrated steady state and progenitor pools at fbm, μ = 0, PTH = P_PTH (normal) (docs/model.md §5.3).
 
     The constraints ``kres OCa* = kform OBa* = χ_BV(fbm)`` are triangular and solved explicitly. Where
     χ = 0 (fbm = 0 or 1) every quantity is 0.
@@ -330,7 +330,7 @@ def closed_form_steady_state(fbm, prm) -> dict:
         OCu = Q_OC / (p[..., I_D_OCU] * pi_M)
         OBu = Q_OB / p[..., I_D_OBU]
     if np.any(pos & ~(margin > 0.0)):
-        raise BadInput("the calibrated steady state does not exist for these parameters (MODEL_SPEC §5.3 needs "
+        raise BadInput("the calibrated steady state does not exist for these parameters (docs/model.md §5.3 needs "
                        "A_L > T·k_OCp·k_RANK·N_RANK); check the RANKL/RANK parameters.")
     if np.any(pos & ~(Q_OB > 0.0)):
         raise BadInput("the calibrated OBu is not positive (D_OBp·π_rep(TGFβ*) <= P_OBp); lower P_OBp_per_day.")
@@ -340,13 +340,13 @@ def closed_form_steady_state(fbm, prm) -> dict:
 
 
 def progenitor_sources(fbm, prm) -> tuple[np.ndarray, np.ndarray]:
-    """``(Q_OC, Q_OB)`` [pM/day]: D_OCu·π_act(MCSF/k)·OCu(fbm) and D_OBu·OBu(fbm) (MODEL_SPEC §5.3)."""
+    """``(Q_OC, Q_OB)`` [pM/day]: D_OCu·π_act(MCSF/k)·OCu(fbm) and D_OBu·OBu(fbm) (docs/model.md §5.3)."""
     s = closed_form_steady_state(fbm, prm)
     return s["Q_OC"], s["Q_OB"]
 
 
 def production_destruction(state, mu, prm) -> tuple[np.ndarray, np.ndarray]:
-    """Right-hand side split per variable into production P ≥ 0 and destruction D ≥ 0 (MODEL_SPEC §3, §4, §11).
+    """Right-hand side split per variable into production P ≥ 0 and destruction D ≥ 0 (docs/model.md §3, §4, §11).
 
     ``d y/dt = P − D``. OBp proliferation counts as production; for fbm, ``P = s_f·kform·OBa`` and
     ``D = s_f·kres·OCa``. OCu and OBu are evaluated at the clipped fbm of ``state``.
@@ -390,14 +390,14 @@ def rhs(state, mu, prm) -> np.ndarray:
 
 
 def turnover_rate(state, prm) -> np.ndarray:
-    """Turnover χ = min(kres·OCa, kform·OBa) [1/day], reported **without** s_f (paper eq. turnover; MODEL_SPEC §4)."""
+    """Turnover χ = min(kres·OCa, kform·OBa) [1/day], **without** s_f (eq. turnover; docs/model.md §4)."""
     y = np.asarray(state, dtype=np.float64)
     p = np.asarray(prm, dtype=np.float64)
     return np.minimum(p[..., I_KRES] * y[..., OCA], p[..., I_KFORM] * y[..., OBA])
 
 
 def steady_state(fbm, prm) -> np.ndarray:
-    """Exact calibrated steady state ``(..., 5)`` for initial fbm (MODEL_SPEC §5.3: initialise every node with it).
+    """Exact calibrated steady state ``(..., 5)`` for initial fbm (docs/model.md §5.3: initialise every node with it).
 
     Args:
         fbm: bone volume fraction in [0, 1], any shape (NaN is rejected).
@@ -413,7 +413,7 @@ def steady_state(fbm, prm) -> np.ndarray:
 
 
 def steady_state_table(fbm_array, params: ModelParams) -> dict:
-    """The calibrated steady state at each fbm (normal PTH, μ = 0), as table columns (MODEL_SPEC §5.3).
+    """The calibrated steady state at each fbm (normal PTH, μ = 0), as table columns (docs/model.md §5.3).
 
     Args:
         fbm_array: 1-D fbm values in [0, 1].
@@ -437,7 +437,7 @@ JAC_FBM_REL_STEP = 1e-7
 
 
 def jacobian(state, mu, prm) -> np.ndarray:
-    """``∂(P − D)/∂y`` ``(..., 5, 5)`` of :func:`production_destruction` (MODEL_SPEC §2-§4).
+    """``∂(P − D)/∂y`` ``(..., 5, 5)`` of :func:`production_destruction` (docs/model.md §2-§4).
 
     Analytic in the four cell columns (chain rule through RANKL(OCp, OBp, OBa), OPG(OBa) and TGFβ(OCa));
     the fbm column, which enters only through the closed-form sources Q_OC(fbm), Q_OB(fbm) of §5.3, by a
@@ -521,7 +521,7 @@ def rhs_clipped(state, mu, prm) -> np.ndarray:
 
 def max_growth_rate(fbm, prm) -> np.ndarray:
     """Largest real part [1/day] of the eigenvalues of the Jacobian at the calibrated steady state of each fbm
-    (μ = 0, the parameters of ``prm``; MODEL_SPEC §5.3, §11). Positive: the steady state is linearly unstable."""
+    (μ = 0, the parameters of ``prm``; docs/model.md §5.3, §11). Positive: the steady state is linearly unstable."""
     f = np.atleast_1d(np.asarray(fbm, dtype=np.float64))
     y = steady_state(f, prm)
     return np.linalg.eigvals(jacobian(y, 0.0, prm)).real.max(axis=-1)
@@ -532,8 +532,8 @@ def unstable_bands(prm, rate_per_day: float = 1e-6) -> tuple[tuple[float, float]
     the Jacobian above ``rate_per_day``; the default, an e-folding time of 2700 years, is far above the
     round-off level |λ| < 1e-9 /day of the neutral fbm mode), edges bisected to 1e-6 relative.
 
-    For the paper preset (s_f = 100) this finds the band near 1 that MODEL_SPEC §11 places "above about 0.985"
-    (it starts at fbm ≈ 0.9805) and a band 0 < fbm ≲ 1e-3 from the beta dome's infinite slope at 0⁺; for the
+    For the paper preset (s_f = 100) this finds the band near 1 (it starts at fbm ≈ 0.9807;
+    docs/model.md §11) and a band 0 < fbm ≲ 1e-3 from the beta dome's infinite slope at 0⁺; for the
     consistent preset only a band below ≈ 5e-6. Returns ``((lo, hi), ...)`` in increasing order.
     """
     grid = np.unique(np.r_[np.geomspace(1e-9, 0.05, 120), np.linspace(0.05, 0.95, 91),

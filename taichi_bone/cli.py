@@ -14,7 +14,7 @@ from pathlib import Path
 from . import __version__
 
 EPILOG = ("Results always state the parameter preset that made them. The default 'paper' preset relies on an "
-          "inferred implementation convention (s_f = 100 on the fbm equation, MODEL_SPEC §10.3); "
+          "inferred implementation convention (s_f = 100 on the fbm equation, docs/model.md §10.3); "
           "'consistent' uses the fbm equation as printed and recalibrates itself.")
 
 
@@ -118,7 +118,7 @@ def cmd_run(args):
     low = [b for b in bands if b[0] < 0.5]
     if n_hi:
         _say(args, f"note: {n_hi} RVEs start above fbm {high[0][0]:.4f}, where this preset's steady state is "
-                   "linearly unstable (computed from the Jacobian; MODEL_SPEC §11 says about 0.985); see --fbm-cap "
+                   "linearly unstable (computed from the Jacobian; docs/model.md §11); see --fbm-cap "
                    "for a sensitivity run")
     n_lo = summary.get("n_rve_start_unstable_low", [0])[0]
     if n_lo:

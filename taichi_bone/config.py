@@ -1,6 +1,6 @@
 """Run configuration: TOML case files layered over the package defaults, and provenance.
 
-Layering (pyro2-style runtime parameters; MODEL_SPEC §0 item 2 and §10.2 for the presets):
+Layering (pyro2-style runtime parameters; docs/model.md §0 item 2 and §10.2 for the presets):
 
 1. package defaults: the :class:`~taichi_bone.params.ModelParams` of the chosen preset and the
    :class:`RunOptions` defaults; the preset is taken from ``--set run.preset=...`` (or ``--set preset=...``),
@@ -61,7 +61,7 @@ __all__ = [
 class RunOptions(_Checked):
     """How one run is executed (not model parameters): preset, scenario, input, output and backend."""
 
-    preset: str = param("paper", "-", "preset", "[D] MODEL_SPEC §10.2", choices=tuple(sorted(PRESETS)),
+    preset: str = param("paper", "-", "preset", "[D] docs/model.md §10.2", choices=tuple(sorted(PRESETS)),
                         doc="parameter preset applied before the case file's values")
     scenario: str = param("osteoporosis", "-", "scenario", "[P] §2.7",
                           doc="scenario name (baseline, osteoporosis, spaceflight, ...); see [scenario]")
@@ -70,10 +70,10 @@ class RunOptions(_Checked):
     spacing_mm: float = param(0.8, "mm", "Δy = Δz", "[P] §2.6", lo=0.0, lo_open=True)
     out: str = param("results", "-", "output folder", "[A]", doc="folder for results.nc, series CSV and pictures")
     arch: str = param("cpu", "-", "Taichi arch", "[A]", choices=("cpu", "cuda", "auto"))
-    precision: str = param("f64", "-", "float type", "[D] MODEL_SPEC §11", choices=("f64", "f32"))
+    precision: str = param("f64", "-", "float type", "[D] docs/model.md §11", choices=("f64", "f32"))
     threads: int = param(0, "-", "CPU threads", "[A]", lo=0, doc="0: all cores")
     duration_years: float = param(40.0, "year", "simulated time", "[P] §3", lo=0.0, lo_open=True)
-    fbm_cap: float = param(1.0, "-", "cap on the initial fbm", "[A] MODEL_SPEC §11", lo=0.0, hi=1.0, lo_open=True,
+    fbm_cap: float = param(1.0, "-", "cap on the initial fbm", "[A] docs/model.md §11", lo=0.0, hi=1.0, lo_open=True,
                            doc="1: no cap; e.g. 0.98 for the paper-preset instability sensitivity run")
     dump_pictures: bool = param(True, "-", "field PNGs", "[A]", doc="write field pictures per mechanics interval")
     resume: bool = param(False, "-", "resume", "[A]", doc="continue from the last interval written in out/")

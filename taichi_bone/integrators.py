@@ -1,4 +1,4 @@
-"""Time integration of the cell ODEs with μ frozen per RVE (MODEL_SPEC §11).
+"""Time integration of the cell ODEs with μ frozen per RVE (docs/model.md §11).
 
 :class:`CellIntegrator` drives the Taichi kernels of :mod:`taichi_bone.kernels.schemes` (one launch per call
 advances every RVE through all its steps); :func:`advance_numpy` is a vectorised NumPy implementation of the same

@@ -1,6 +1,6 @@
 """Micromechanics of cortical bone tissue: Mori-Tanaka homogenisation of bone matrix with cylindrical
 vascular pores, in Kelvin-Mandel notation (paper §2.1, eqs. cmacro, micro-macro-strain, macro-sed,
-micro-sed; MODEL_SPEC §7; Hellmich 2008, Scheiner 2013).
+micro-sed; docs/model.md §7; Hellmich 2008, Scheiner 2013).
 
 This is the NumPy float64 reference. The Taichi kernel :func:`taichi_bone.kernels.mechanics.homogenise`
 evaluates the same homogenisation per node with 3x3 algebra and is tested against this module.
@@ -11,7 +11,7 @@ Conventions:
     * Index 1 = x (femur axis and pore axis), 2 = y (antero-posterior), 3 = z (medio-lateral); array
       index 0, 1, 2 in code.
     * Stiffness in GPa, compliance-like tensors (Hill tensor P) in 1/GPa.
-    * The tissue strain is uniaxial (only ε_xx ≠ 0, Euler-Bernoulli, MODEL_SPEC §7), so the per-node
+    * The tissue strain is uniaxial (only ε_xx ≠ 0, Euler-Bernoulli, docs/model.md §7), so the per-node
       quantities the beam needs are C_1111, C_1122, C_1133 and W with Ψ_micro = W·ε_xx².
 """
 from __future__ import annotations
@@ -53,10 +53,10 @@ def mandel_to_tensor(m: np.ndarray) -> np.ndarray:
 
 
 def bone_matrix_stiffness(p: MicromechanicsParams) -> np.ndarray:
-    """Stiffness c_bm of the (orthotropic) bone matrix, Mandel 6x6, GPa (paper Table 1; MODEL_SPEC §7).
+    """Stiffness c_bm of the (orthotropic) bone matrix, Mandel 6x6, GPa (paper Table 1; docs/model.md §7).
 
     Normal block from Table 1 (x longitudinal); Mandel shear diagonal (23, 13, 12) from the params
-    (recommended relabelled order 9.3 / 11.5 / 12.9 GPa, MODEL_SPEC §7).
+    (recommended relabelled order 9.3 / 11.5 / 12.9 GPa, docs/model.md §7).
     """
     c = np.zeros((6, 6))
     c[0, 0], c[1, 1], c[2, 2] = p.c1111_GPa, p.c2222_GPa, p.c3333_GPa
@@ -81,7 +81,7 @@ def water_stiffness(p: MicromechanicsParams) -> np.ndarray:
 
 
 def hill_tensor_cylinder(c: np.ndarray, n_points: int = 64) -> np.ndarray:
-    """Hill tensor P of an infinite cylinder along x1 embedded in a matrix of stiffness ``c`` (MODEL_SPEC §7).
+    """Hill tensor P of an infinite cylinder along x1 embedded in a matrix of stiffness ``c`` (docs/model.md §7).
 
     ``P_ijkl = (1/2π) ∫₀^{2π} sym_(ij)(kl)[ξ_j ξ_l (K(ξ)⁻¹)_ik] dφ`` with ``ξ = (0, cos φ, sin φ)`` and
     the acoustic tensor ``K_ik(ξ) = c_ijkl ξ_j ξ_l``. The integrand is smooth and periodic, so the
@@ -142,7 +142,7 @@ def hill_tensor(p: MicromechanicsParams) -> np.ndarray:
 
 
 def mori_tanaka(fbm, p: MicromechanicsParams):
-    """Mori-Tanaka estimate with bone matrix as host and pores as inclusions (MODEL_SPEC §7).
+    """Mori-Tanaka estimate with bone matrix as host and pores as inclusions (docs/model.md §7).
 
     ``A_vas^∞ = [I + P:(c_vas − c_bm)]⁻¹``, ``A_bm = [f_vas A_vas^∞ + f_bm I]⁻¹``, ``A_vas = A_vas^∞:A_bm``,
     ``C_tissue = f_bm c_bm:A_bm + f_vas c_vas:A_vas`` [P eq. cmacro], with ``f_vas = 1 − f_bm``.

@@ -1,17 +1,17 @@
 """Model parameters as frozen dataclasses, one per sub-model, and the two named presets.
 
 Every field carries its unit in its name, and in its metadata the paper symbol, the source tag of
-MODEL_SPEC (``[P]`` paper, ``[E]`` earlier paper, ``[D]`` derived, ``[A]`` assumption, ``[I]``
+docs/model.md (``[P]`` paper, ``[E]`` earlier paper, ``[D]`` derived, ``[A]`` assumption, ``[I]``
 inferred) and an admissible range. ``__post_init__`` checks the range and raises a ``BadInput``
 (a ``ValueError``) that names the field and the fix.
 
-Presets (MODEL_SPEC §0 item 2, §10.2) are named values of these dataclasses, not if-branches:
+Presets (docs/model.md §0 item 2, §10.2) are named values of these dataclasses, not if-branches:
 
 * ``paper`` (default): s_f = 100, an *inferred implementation convention* that reproduces the
   paper's calibrations, with the published P_PTH^OP = 2.954 pM, κ = 18/19 pM/day, λ = 0.5.
 * ``consistent``: s_f = 1, the fbm equation exactly as printed. P_PTH^OP and κ must be
   recalibrated by the software on the geometry simulated; the values here are only the
-  indicative ones of MODEL_SPEC §10.2 (synthetic section).
+  indicative ones of docs/model.md §10.2 (synthetic section).
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ NONNEG = dict(lo=0.0)
 
 @dataclass(frozen=True)
 class CellParams(_Checked):
-    """Bone cell population model and signalling (paper Table 1, App. A-B; MODEL_SPEC §2-§3, §13)."""
+    """Bone cell population model and signalling (paper Table 1, App. A-B; docs/model.md §2-§3, §13)."""
 
     D_OCu_per_day: float = param(0.42, "1/day", "D_OCu", "[P] Pivonka 2013", **POS)
     D_OCp_per_day: float = param(2.1, "1/day", "D_OCp", "[P] Buenzli 2012", **POS)
@@ -100,13 +100,13 @@ class CellParams(_Checked):
 @dataclass(frozen=True)
 class BoneParams(_Checked):
     """Bone volume fraction evolution, turnover dome and the Appendix B recalibration
-    (paper eqs. (fbm), (turnover), §2.3, App. B; MODEL_SPEC §4-§6)."""
+    (paper eqs. (fbm), (turnover), §2.3, App. B; docs/model.md §4-§6)."""
 
     kres_um3_per_day: float = param(9.43e3, "µm³/(cell·day)", "k_res", "[P] Buenzli 2014a", **POS)
     kform_um3_per_day: float = param(150.0, "µm³/(cell·day)", "k_form", "[P] Buenzli 2014a", **POS)
     s_f: float = param(100.0, "-", "s_f", "[I] paper preset 100 (inferred convention); [P] literal 1", **POS,
-                       doc="factor on the fbm equation, MODEL_SPEC §10.3")
-    dome: str = param("beta", "-", "χ_BV", "[D] MODEL_SPEC §5.2 / §5.4", choices=("beta", "power"))
+                       doc="factor on the fbm equation, docs/model.md §10.3")
+    dome: str = param("beta", "-", "χ_BV", "[D] docs/model.md §5.2 / §5.4", choices=("beta", "power"))
     chi_trabecular_per_day: float = param(1.43e-4, "1/day", "χ_BV(0.20)", "[P] Parfitt", **POS)
     fbm_trabecular: float = param(0.20, "-", "fbm at trabecular turnover", "[P]", lo=0.0, hi=1.0, lo_open=True)
     chi_cortical_per_day: float = param(0.77e-4, "1/day", "χ_BV(0.95)", "[P] Parfitt", **POS)
@@ -122,7 +122,7 @@ class BoneParams(_Checked):
 @dataclass(frozen=True)
 class MicromechanicsParams(_Checked):
     """Bone matrix and vascular pore stiffness, Mori-Tanaka homogenisation (paper §2.1, Table 1;
-    MODEL_SPEC §7). Index 1 = x (femur and pore axis), 2 = y, 3 = z; Kelvin-Mandel notation."""
+    docs/model.md §7). Index 1 = x (femur and pore axis), 2 = y, 3 = z; Kelvin-Mandel notation."""
 
     c1111_GPa: float = param(28.4, "GPa", "c_bm,1111", "[P] Table 1", **POS)
     c1122_GPa: float = param(11.0, "GPa", "c_bm,1122", "[P] Table 1", **NONNEG)
@@ -140,7 +140,7 @@ class MicromechanicsParams(_Checked):
 
 @dataclass(frozen=True)
 class LoadParams(_Checked):
-    """Loads at the mid-shaft (paper §2.6; MODEL_SPEC §8). The bending moment acts along m̂, the
+    """Loads at the mid-shaft (paper §2.6; docs/model.md §8). The bending moment acts along m̂, the
     unit vector at ``bending_angle_deg`` from +y (antero-posterior) towards +z (lateral)."""
 
     axial_force_N: float = param(-700.0, "N", "N_x", "[P] compression")
@@ -152,7 +152,7 @@ class LoadParams(_Checked):
 @dataclass(frozen=True)
 class StimulusParams(_Checked):
     """Mechanical stimulus and its coupling to the cells (paper eqs. (mech-stimulus), (kappa_eq),
-    (proliferation_eq); MODEL_SPEC §9)."""
+    (proliferation_eq); docs/model.md §9)."""
 
     kind: str = param("micro", "-", "Ψ", "[P] bone-matrix (micro) or tissue SED", choices=stimulus.NAMES,
                       doc="; ".join(f"{k.name}: {k.summary}" for k in stimulus.KINDS.values()))
@@ -170,7 +170,7 @@ class StimulusParams(_Checked):
 
 @dataclass(frozen=True)
 class HormoneParams(_Checked):
-    """PTH levels (paper eq. (pth); MODEL_SPEC §2, §10)."""
+    """PTH levels (paper eq. (pth); docs/model.md §2, §10)."""
 
     PTH_normal_pM: float = param(2.907, "pM", "P_PTH", "[P] = 250/86", **POS)
     PTH_osteoporosis_pM: float = param(2.954, "pM", "P_PTH^OP", "[P] paper preset; consistent: recalibrate", **POS)
@@ -178,9 +178,9 @@ class HormoneParams(_Checked):
 
 @dataclass(frozen=True)
 class NumericsParams(_Checked):
-    """Time integration (MODEL_SPEC §11)."""
+    """Time integration (docs/model.md §11)."""
 
-    scheme: str = param("ros4", "-", "integrator", "[D] MODEL_SPEC §11 (ros4: this package)",
+    scheme: str = param("ros4", "-", "integrator", "[D] docs/model.md §11 (ros4: this package)",
                         choices=schemes.NAMES,
                         doc="; ".join(f"{s.name}: {s.summary}" for s in schemes.SCHEMES.values()))
     dt_day: float = param(0.25, "day", "Δt (cells)", "[D] fixed substep (ros4: first trial step of each "
@@ -188,7 +188,7 @@ class NumericsParams(_Checked):
     rtol: float = param(1e-6, "-", "rtol (cells)", "[D] relative tolerance of ros4 (other schemes ignore it)",
                         lo=1e-12, hi=1e-2)
     dt_mech_day: float = param(730.0, "day", "Δt (mechanics)", "[P] App. B", lo=1.0, hi=36500.0)
-    positivity_floor: float = param(1e-30, "-", "Patankar division guard", "[A] MODEL_SPEC §11", **POS)
+    positivity_floor: float = param(1e-30, "-", "Patankar division guard", "[A] docs/model.md §11", **POS)
 
 
 @dataclass(frozen=True)
@@ -232,10 +232,10 @@ SECTION_CLASSES = {"cells": CellParams, "bone": BoneParams, "micro": Micromechan
                    "stimulus": StimulusParams, "hormones": HormoneParams, "numerics": NumericsParams}
 
 PRESETS: dict[str, ModelParams] = {
-    # s_f = 100 is an inferred implementation convention (MODEL_SPEC §10.3): results say so.
+    # s_f = 100 is an inferred implementation convention (docs/model.md §10.3): results say so.
     "paper": ModelParams(preset="paper"),
     # The literal, dimensionally consistent fbm equation; deregulations are only indicative here and are
-    # recalibrated by taichi_bone.calibration on the geometry being simulated (MODEL_SPEC §10.2).
+    # recalibrated by taichi_bone.calibration on the geometry being simulated (docs/model.md §10.2).
     "consistent": ModelParams(
         preset="consistent",
         bone=BoneParams(s_f=1.0),
@@ -245,7 +245,7 @@ PRESETS: dict[str, ModelParams] = {
 }
 
 PRESET_NOTES = {
-    "paper": "s_f = 100 on the fbm equation: an inferred implementation convention (MODEL_SPEC §10.3) that "
+    "paper": "s_f = 100 on the fbm equation: an inferred implementation convention (docs/model.md §10.3) that "
              "reproduces the published calibrations; not stated in the paper.",
     "consistent": "s_f = 1, the fbm equation as printed; PTH and kappa must be recalibrated on the simulated "
                   "geometry (taichi-bone calibrate).",

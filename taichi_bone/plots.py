@@ -45,7 +45,7 @@ __all__ = [
     "write_index",
 ]
 
-DAYS_PER_YEAR = 365.0  # MODEL_SPEC §1
+DAYS_PER_YEAR = 365.0  # docs/model.md §1
 
 LABELS = {"fbm": "f_bm (-)", "mu": "μ (-)", "mu_micro": "μ, micro SED (-)", "mu_tissue": "μ, tissue SED (-)",
           "chi_per_day": "turnover χ_BV (1/day)", "fbm_change": "Δf_bm (-)"}

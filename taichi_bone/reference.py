@@ -1,4 +1,4 @@
-"""High-accuracy reference solutions of the cell ODEs for single RVEs (MODEL_SPEC §11: the default scheme's
+"""High-accuracy reference solutions of the cell ODEs for single RVEs (docs/model.md §11: the default scheme's
 accuracy must be demonstrated against a SciPy Radau/BDF reference in float64).
 
 The right-hand side is :func:`taichi_bone.cells.rhs` (the kernels' NumPy twin); the integrator is

@@ -1,6 +1,6 @@
 """Results on disk: a NetCDF4 file written as each mechanics interval finishes, and a light reader.
 
-The staggered scheme of the paper (§2.4, Fig. 2; MODEL_SPEC §11) produces one snapshot per mechanics
+The staggered scheme of the paper (§2.4, Fig. 2; docs/model.md §11) produces one snapshot per mechanics
 interval. :class:`ResultWriter` appends it to the file and flushes it to disk at once, so an interrupted run
 keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
 the per-member series (bone area, loads, PTH, ...) grows next to the file at the same time.
@@ -9,7 +9,7 @@ Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
 
 * dimensions ``member`` (K ensemble members), ``time`` (unlimited), ``y`` (ny), ``z`` (nz);
 * coordinates ``member(member)``, ``time_day(time)``, ``y_mm(y)``, ``z_mm(z)`` (model frame: y
-  antero-posterior, +y anterior; z medio-lateral, +z lateral; MODEL_SPEC §1);
+  antero-posterior, +y anterior; z medio-lateral, +z lateral; docs/model.md §1);
 * snapshot grids ``(member, time, y, z)``, NaN outside the section: see :data:`FIELDS`;
 * snapshot series ``(member, time)``: see :data:`SERIES`;
 * static ``mask(y, z)`` int8, ``fbm_initial(y, z)`` and the per-member parameters ``(member,)`` the caller

@@ -2,7 +2,7 @@
 
 Entry points (the CLI, scripts, ``tests/conftest.py``) call :func:`init` once per process. The
 library itself never initialises Taichi, and nothing happens at import. After ``ti.reset()`` or a
-second ``ti.init()`` old kernels crash Python (TAICHI_NOTES), so :func:`init` refuses to
+second ``ti.init()`` old kernels crash Python (docs/taichi.md), so :func:`init` refuses to
 re-initialise with different settings and is a no-op with the same ones.
 """
 from __future__ import annotations

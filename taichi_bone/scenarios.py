@@ -1,5 +1,5 @@
 """Deregulation scenarios as data: piecewise-constant schedules of load factor and PTH over time
-(paper §2.7, §3; MODEL_SPEC §10.1).
+(paper §2.7, §3; docs/model.md §10.1).
 
 A schedule is a tuple of ``(t_start_day, value)`` pieces sorted by time, the first at t = 0. PTH
 values may be numbers (pM) or the symbols ``"normal"`` / ``"osteoporosis"``, resolved per
@@ -137,20 +137,20 @@ class Scenario:
 
 
 YEAR = DAYS_PER_YEAR
-HALF_YEAR = DAYS_PER_YEAR / 2.0  # 182.5 d (MODEL_SPEC §1)
+HALF_YEAR = DAYS_PER_YEAR / 2.0  # 182.5 d (docs/model.md §1)
 
 
 def baseline(years: float = 40.0) -> Scenario:
 
 
-    """Healthy steady state for ``years``: normal PTH, habitual loads (MODEL_SPEC §10.1)."""
+    """Healthy steady state for ``years``: normal PTH, habitual loads (docs/model.md §10.1)."""
     return Scenario("baseline", years * YEAR, description="healthy steady state: PTH 2.907 pM, habitual loads")
 
 
 def osteoporosis(years: float = 40.0) -> Scenario:
 
 
-    """PTH raised to P_PTH^OP from t = 0 for ``years`` (MODEL_SPEC §10.1)."""
+    """PTH raised to P_PTH^OP from t = 0 for ``years`` (docs/model.md §10.1)."""
     return Scenario("osteoporosis", years * YEAR, PTH_pM=((0.0, "osteoporosis"),),
                     description="post-menopausal osteoporosis: PTH raised to P_PTH^OP from t = 0")
 

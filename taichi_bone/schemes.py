@@ -1,4 +1,4 @@
-"""The registry of the cell-ODE integration schemes (MODEL_SPEC §11): one entry per scheme, read by the parameter
+"""The registry of the cell-ODE integration schemes (docs/model.md §11): one entry per scheme, read by the parameter
 checks (``NumericsParams.scheme``), :class:`taichi_bone.integrators.CellIntegrator`, its NumPy twin and the tests.
 
 A new scheme is an entry here, its kernel branch in :mod:`taichi_bone.kernels.schemes` (a fixed-substep scheme: a

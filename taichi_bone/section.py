@@ -1,6 +1,6 @@
 """The model's cross-section: an fbm grid in the model frame, and its validation.
 
-Model frame (MODEL_SPEC §1, §8): x is the femur axis, **y the antero-posterior axis (+y
+Model frame (docs/model.md §1, §8): x is the femur axis, **y the antero-posterior axis (+y
 anterior)** and **z the medio-lateral axis (+z lateral)**. ``fbm[i, j]`` sits at
 ``y = y0_mm + i*spacing_mm`` and ``z = z0_mm + j*spacing_mm``. NaN marks nodes outside the
 sub-periosteal domain; the marrow cavity is inside (fbm ≈ 0 there).

@@ -1,5 +1,5 @@
 """The coupled remodelling simulation: the staggered loop of paper §2.6 and Appendix B
-(MODEL_SPEC §10-§11).
+(docs/model.md §10-§11).
 
 At t = 0 the mechanics (homogenised stiffness, normal-force centre, beam solution, strain energy
 densities) is computed with the initial fbm and **habitual loads**: that is the reference
@@ -75,7 +75,7 @@ class RunRecord:
 def instability_bands(p: ModelParams) -> tuple[tuple[float, float], ...]:
     """fbm intervals where the calibrated healthy steady state of ``p`` is linearly unstable (computed from the
     Jacobian by :func:`taichi_bone.cells.unstable_bands`; cached per parameter set). Paper preset:
-    (0, 1.05e-3) and (0.9807, 1); MODEL_SPEC §11 gives "above about 0.985" for the upper band."""
+    (0, 1.05e-3) and (0.9807, 1); docs/model.md §11."""
     return _bands(p.cells, p.bone, p.hormones.PTH_normal_pM, p.numerics.positivity_floor)
 
 
@@ -97,7 +97,7 @@ class Simulation:
             scheme and substep; every other value may differ.
         scenario: the load and PTH schedule.
         labels: K labels for the results.
-        fbm_cap: optional cap on the initial fbm (MODEL_SPEC §11 sensitivity run, e.g. 0.98).
+        fbm_cap: optional cap on the initial fbm (docs/model.md §11 sensitivity run, e.g. 0.98).
     """
 
     def __init__(self, section: Section, members: Sequence[ModelParams], scenario: Scenario,
@@ -126,7 +126,7 @@ class Simulation:
         self.n = fbm0.size
         self.area_mm2 = section.area_element_mm2
         self.t_day = 0.0
-        # Exact steady state of every RVE from its initial fbm, at normal PTH (MODEL_SPEC §5.3).
+        # Exact steady state of every RVE from its initial fbm, at normal PTH (docs/model.md §5.3).
         self.state = np.empty((self.K, self.n, 5))
         for k, p in enumerate(self.members):
             self.state[k] = cells.steady_state(fbm0, p)
@@ -163,7 +163,7 @@ class Simulation:
         return self._beam_solvers[k].solve(f, load_factor).member(0)
 
     def update_mechanics(self, k: int) -> None:
-        """Recompute stiffness, NC, beam solution, SEDs and the frozen stimulus of member ``k`` (MODEL_SPEC §8-§9)."""
+        """Recompute stiffness, NC, beam, SEDs and the frozen stimulus of member ``k`` (docs/model.md §8-§9)."""
         p = self.members[k]
         sol = self._beam(k, self.scenario.load_at(self.t_day))
         self.last_beam[k] = sol
@@ -174,7 +174,7 @@ class Simulation:
 
     # ----------------------------------------------------------------------------------------- schedule
     def mechanics_times(self, k: int) -> np.ndarray:
-        """t = 0, every dt_mech of member k, and every load/hormone change (MODEL_SPEC §10.1, §11)."""
+        """t = 0, every dt_mech of member k, and every load/hormone change (docs/model.md §10.1, §11)."""
         dur = self.scenario.duration_days
         step = self.members[k].numerics.dt_mech_day
         regular = step * np.arange(0, int(math.floor(dur / step + 1e-9)) + 1)
@@ -207,7 +207,7 @@ class Simulation:
         return self.state[:, :, 4].sum(axis=1) * self.area_mm2
 
     def turnover_rate(self) -> np.ndarray:
-        """(K, n) turnover rate χ_BV [1/day] of the current state (without s_f; MODEL_SPEC §4)."""
+        """(K, n) turnover rate χ_BV [1/day] of the current state (without s_f; docs/model.md §4)."""
         return np.stack([cells.turnover_rate(self.state[k], self._rows0[k]) for k in range(self.K)])
 
     def snapshot(self, mechanics_update: bool) -> Snapshot:
@@ -224,7 +224,7 @@ class Simulation:
         return np.array(out)
 
     def n_unstable_start(self) -> np.ndarray:
-        """(K,) RVEs whose initial fbm lies in an unstable band near 1 (:func:`instability_bands`; MODEL_SPEC §11)."""
+        """(K,) RVEs that start in an unstable band near 1 (:func:`instability_bands`; docs/model.md §11)."""
         return self._n_in_bands(high=True)
 
     def n_unstable_low_start(self) -> np.ndarray:

@@ -1,9 +1,9 @@
 """Mechanical stimulus and its coupling to the cells (paper eqs. (mech-stimulus), (kappa_eq),
-(proliferation_eq); MODEL_SPEC §9). NumPy float64; twins of :mod:`taichi_bone.kernels.stimulus`.
+(proliferation_eq); docs/model.md §9). NumPy float64; twins of :mod:`taichi_bone.kernels.stimulus`.
 
 * ``μ = (Ψ − Ψ₀)/(Ψ₀ + K)``, with Ψ₀ the SED of the initial fbm under normal loads (kept fixed) and
   ``K = 1e-6 GPa``.
-* ``β_RANKL^mech = −κ μ`` for μ ≤ 0, else 0 [pM/day]; it enters only the numerator of RANKL (MODEL_SPEC §2).
+* ``β_RANKL^mech = −κ μ`` for μ ≤ 0, else 0 [pM/day]; it enters only the numerator of RANKL (docs/model.md §2).
 * ``P_OBp(μ) = P_OBp (1 + min(λ μ, 1))`` for μ > 0, else ``P_OBp`` [1/day] (saturates at ``2 P_OBp``).
 
 :data:`KINDS` is the registry of stimulus kinds (``StimulusParams.kind``): which strain energy density of the beam
@@ -55,7 +55,7 @@ COUPLED = tuple(k for k in KINDS.values() if k.couples)
 
 
 def stimulus_mu(psi_GPa, psi0_GPa, K_GPa: float = 1e-6) -> np.ndarray:
-    """Mechanical stimulus μ [-] (paper eq. mech-stimulus; MODEL_SPEC §9).
+    """Mechanical stimulus μ [-] (paper eq. mech-stimulus; docs/model.md §9).
 
     Args:
         psi_GPa: current strain energy density Ψ [GPa], any shape.

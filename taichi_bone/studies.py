@@ -1,4 +1,4 @@
-"""The paper's numerical studies, each one ensemble run (paper §3, Appendix B; MODEL_SPEC §10.4, §11).
+"""The paper's numerical studies, each one ensemble run (paper §3, Appendix B; docs/model.md §10.4, §11).
 
 * :func:`dt_mech_study`: sensitivity of a 40-year osteoporosis run with feedback to the mechanics
   update interval (250 d, 1, 2, 5, 10 years), tracking the RVE at y = 0, z = -10 mm from the

@@ -1,14 +1,14 @@
-"""Geometric feedback: the turnover dome χ_BV(fbm) (paper §2.3, Fig. 4a; MODEL_SPEC §5.1, §5.2, §5.4).
+"""Geometric feedback: the turnover dome χ_BV(fbm) (paper §2.3, Fig. 4a; docs/model.md §5.1, §5.2, §5.4).
 
 The paper gives χ_BV only as a figure, with the constraints χ(0) = χ(1) = 0, χ(0.20) = 1.43e-4 /day,
 χ(0.95) = 0.77e-4 /day (Parfitt) and a maximum at fbm = 0.35. Two domes satisfy them:
 
-* ``beta`` (recommended, MODEL_SPEC §5.2): ``χ(f) = A f^a (1 − f)^b``; the constraints fix A, a, b uniquely.
-* ``power`` (MODEL_SPEC §5.4): a C² piecewise "power dome", cubic below the peak and ``1 − x^q`` above it;
-  unstable with the ``paper`` preset near fbm = 0.95 (MODEL_SPEC §5.4, §11).
+* ``beta`` (recommended, docs/model.md §5.2): ``χ(f) = A f^a (1 − f)^b``; the constraints fix A, a, b uniquely.
+* ``power`` (docs/model.md §5.4): a C² piecewise "power dome", cubic below the peak and ``1 − x^q`` above it;
+  unstable with the ``paper`` preset near fbm = 0.95 (docs/model.md §5.4, §11).
 
 The coefficients are **computed** from :class:`~taichi_bone.params.BoneParams` (the constraint points), never
-typed in; MODEL_SPEC's values (A = 2.027012e-4, a = 0.172389, b = 0.320151) are test targets only.
+typed in; the values of docs/model.md §5.2 (A = 2.027012e-4, a = 0.172389, b = 0.320151) are test targets only.
 """
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def _check_points(bone: BoneParams) -> tuple[float, float, float, float, float]:
 
 
 def beta_dome_coefficients(bone: BoneParams) -> tuple[float, float, float]:
-    """A, a, b of the beta dome through the two Parfitt points with its maximum at ``fbm_peak`` (MODEL_SPEC §5.2).
+    """A, a, b of the beta dome through the two Parfitt points with its maximum at ``fbm_peak`` (docs/model.md §5.2).
 
     The maximum of ``f^a (1−f)^b`` is at ``a/(a+b) = f_p``, so ``b = a (1−f_p)/f_p``; the ratio
     ``χ(f1)/χ(f2)`` then fixes ``a``, and ``χ(f1)`` fixes ``A``.
@@ -78,7 +78,7 @@ def beta_dome_coefficients(bone: BoneParams) -> tuple[float, float, float]:
 
 
 def power_dome_coefficients(bone: BoneParams) -> tuple[float, float]:
-    """χ_max and q of the piecewise power dome (MODEL_SPEC §5.4).
+    """χ_max and q of the piecewise power dome (docs/model.md §5.4).
 
     ``χ = χ_max [1 − (1 − f/f_p)^3]`` for ``f ≤ f_p`` and ``χ_max [1 − ((f − f_p)/(1 − f_p))^q]`` above;
     χ(f1) fixes χ_max (f1 < f_p) and χ(f2) fixes q (f2 > f_p).
@@ -116,9 +116,9 @@ def chi_dome(fbm, code, A, a, b, chi_max, q, f_peak) -> np.ndarray:
     f = np.clip(np.asarray(fbm, dtype=np.float64), 0.0, 1.0)
     inside = (f > 0.0) & (f < 1.0)
     fs = np.where(inside, f, 0.5)
-    # MODEL_SPEC §5.2: χ = A f^a (1−f)^b, evaluated as exp(a ln f + b ln(1−f))
+    # docs/model.md §5.2: χ = A f^a (1−f)^b, evaluated as exp(a ln f + b ln(1−f))
     beta = A * np.exp(a * np.log(fs) + b * np.log1p(-fs))
-    # MODEL_SPEC §5.4: cubic rise to the peak, 1 − x^q fall to 1
+    # docs/model.md §5.4: cubic rise to the peak, 1 − x^q fall to 1
     lo = 1.0 - (1.0 - fs / f_peak) ** 3
     hi = 1.0 - ((np.maximum(fs, f_peak) - f_peak) / (1.0 - f_peak)) ** q
     power = chi_max * np.where(fs <= f_peak, lo, hi)
@@ -131,7 +131,7 @@ def chi_from_coefficients(fbm, c: DomeCoefficients) -> np.ndarray:
 
 
 def chi_BV(fbm, bone: BoneParams | None = None) -> np.ndarray:
-    """The turnover rate χ_BV(fbm) [1/day] of the dome selected by ``bone.dome`` (MODEL_SPEC §5).
+    """The turnover rate χ_BV(fbm) [1/day] of the dome selected by ``bone.dome`` (docs/model.md §5).
 
     Args:
         fbm: bone volume fraction in [0, 1] (clipped), any shape.

@@ -3,14 +3,14 @@
 Inside the package: time in days, cell densities and molecular concentrations in pM, bone volume
 fraction as a fraction in [0, 1], stiffness and strain energy density in GPa, forces in N, moments
 in N·m, section coordinates in mm (converted to m inside the beam integrals). Conversions happen
-at the boundary only, through the constants and functions of this module (MODEL_SPEC §0, §1).
+at the boundary only, through the constants and functions of this module (docs/model.md §0, §1).
 """
 
 AVOGADRO_PER_MOL = 6.02214076e23
-#: 1 pM = 1e-12 mol/L = 1e-12 * N_A / 1e15 µm³ = 6.02214076e-4 cells per µm³ (MODEL_SPEC §0, §13)
+#: 1 pM = 1e-12 mol/L = 1e-12 * N_A / 1e15 µm³ = 6.02214076e-4 cells per µm³ (docs/model.md §0, §13)
 CELLS_PER_UM3_PER_PM = AVOGADRO_PER_MOL * 1e-12 / 1e15
 
-DAYS_PER_YEAR = 365.0  # MODEL_SPEC §1 [A]
+DAYS_PER_YEAR = 365.0  # docs/model.md §1 [A]
 MM_PER_M = 1e3
 PA_PER_GPA = 1e9
 
@@ -18,7 +18,7 @@ PA_PER_GPA = 1e9
 def per_cell_rate_to_per_pM_day(rate_um3_per_cell_day: float) -> float:
     """Convert a per-cell volumetric rate (µm³ of bone per cell per day) into 1/(pM·day).
 
-    ``kres = 9.43e3 µm³/day -> 5.67888 /(pM·day)``, ``kform = 150 -> 0.0903321`` (MODEL_SPEC §0, §4).
+    ``kres = 9.43e3 µm³/day -> 5.67888 /(pM·day)``, ``kform = 150 -> 0.0903321`` (docs/model.md §0, §4).
     """
     return rate_um3_per_cell_day * CELLS_PER_UM3_PER_PM
 

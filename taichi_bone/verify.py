@@ -1,7 +1,7 @@
-"""Integrator verification: the kernel schemes against a SciPy Radau reference (MODEL_SPEC §11, §14.14).
+"""Integrator verification: the kernel schemes against a SciPy Radau reference (docs/model.md §11, §14.14).
 
 :func:`error_table` runs single RVEs (initial fbm 0.9, exact steady state) through the four test cases of
-MODEL_SPEC §11 (`paper`/`consistent` preset × osteoporotic PTH / disuse) with every fixed-substep scheme at
+docs/model.md §11 (`paper`/`consistent` preset × osteoporotic PTH / disuse) with every fixed-substep scheme at
 several dt and the adaptive scheme ``ros4`` at several rtol, and reports the relative error in the change of
 fbm against Radau (rtol 1e-10) and the observed order between successive dt (for ros4: the slope of log error
 against log rtol, about 1 when the error is proportional to the tolerance). :func:`format_table` renders the
@@ -39,7 +39,7 @@ class VerifyCase:
 
 
 def default_cases() -> tuple[VerifyCase, ...]:
-    """The four cases of MODEL_SPEC §11: 5 years of osteoporotic PTH (no mechanics), 6 months of disuse."""
+    """The four cases of docs/model.md §11: 5 years of osteoporotic PTH (no mechanics), 6 months of disuse."""
     paper, cons = preset("paper"), preset("consistent")
     return (
         VerifyCase("paper PTH 5 y", "paper", paper.hormones.PTH_osteoporosis_pM, 0.0, 0.0, 0.0, 5 * 365.0),

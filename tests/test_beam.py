@@ -1,4 +1,4 @@
-"""Tests of the generalised beam theory (MODEL_SPEC §8) on the Taichi kernels and on its NumPy twin."""
+"""Tests of the generalised beam theory (docs/model.md §8) on the Taichi kernels and on its NumPy twin."""
 import json
 
 import numpy as np
@@ -35,7 +35,7 @@ def _annulus(R, r):
 
 
 def _ellipse_section(a=14.5, b=13.5, inner=0.6, f_cortex=0.93, f_marrow=0.03, seed=None):
-    """Synthetic test section (MODEL_SPEC §8): ellipse with semi-axes a (y) × b (z), an elliptical marrow
+    """Synthetic test section (docs/model.md §8): ellipse with semi-axes a (y) × b (z), an elliptical marrow
     cavity ``inner``·(a, b) with fbm f_marrow, a cortex of fbm f_cortex; optional random fbm noise."""
     g = H * np.arange(-20, 21)
     yy, zz = np.meshgrid(g, g, indexing="ij")
@@ -273,8 +273,8 @@ def test_reduction_order_is_fixed_chunks():
 # ----------------------------------------------------------------------------------- the synthetic section
 
 
-def test_synthetic_section_matches_model_spec():
-    """MODEL_SPEC §8 quotes EA = 1.113e7 N, ε₁ = −6.29e-5, κ₂ = 0.0764 /m, ε_xx ∈ [−1.07, 0.95]e-3,
+def test_synthetic_section_matches_the_documented_values():
+    """docs/model.md §8 quotes EA = 1.113e7 N, ε₁ = −6.29e-5, κ₂ = 0.0764 /m, ε_xx ∈ [−1.07, 0.95]e-3,
     max Ψ_tissue = 1.49e-5 GPa and max Ψ_micro = 1.54e-5 GPa for an ellipse of semi-axes 14.5 × 13.5 mm,
     cortex fbm 0.93, 0.8 mm grid (960 nodes). The endosteal contour is not given; here it is an ellipse
     at 0.6 of the periosteal one with marrow fbm 0.03 (953 nodes), so the tolerance is loose (10 %)."""

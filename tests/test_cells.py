@@ -1,4 +1,4 @@
-"""Cell population model, signalling, closed-form steady state and Appendix B factors (MODEL_SPEC §2-§6, §14)."""
+"""Cell population model, signalling, closed-form steady state and Appendix B factors (docs/model.md §2-§6, §14)."""
 import numpy as np
 import pytest
 from taichi_bone.kernels import cells as kc
@@ -8,7 +8,7 @@ from taichi_bone.errors import BadInput
 
 PAPER = params.preset("paper")
 
-# MODEL_SPEC §5.3 table (recommended dome, pM)
+# docs/model.md §5.3 table (recommended dome, pM)
 SPEC_TABLE = {
     0.05: (1.267e-3, 2.562e-3, 1.267e-4, 2.095e-5, 1.763e-3, 1.317e-3, 1.005e-4, 1.203),
     0.20: (1.746e-3, 2.640e-3, 1.746e-4, 2.518e-5, 2.141e-3, 1.583e-3, 1.208e-4, 1.226),
@@ -28,7 +28,7 @@ def test_steady_state_table_reproduces_spec():
                       "RANKL_pM", "OPG_pM"}
     for j, col in enumerate(COLS):
         expect = np.array([SPEC_TABLE[v][j] for v in f])
-        # the spec quotes 4 significant digits: 1e-3 relative is the rounding half-width
+        # docs/model.md §5.3 quotes 4 significant digits: 1e-3 relative is the rounding half-width
         np.testing.assert_allclose(t[col], expect, rtol=1e-3, err_msg=col)
     np.testing.assert_allclose(t["OCa_pM"] * 5.67888, t["chi_per_day"], rtol=1e-5)
     assert t["OPG_pM"][list(f).index(0.9)] == pytest.approx(1.40e4, rel=5e-3)
@@ -44,7 +44,7 @@ def test_turnover_constraints_hold_exactly():
     np.testing.assert_allclose(cells.turnover_rate(y, prm), chi, rtol=1e-14)
     s = cells.closed_form_steady_state(f, prm)
     assert np.all(s["OCu"] > 0) and np.all(s["OBu"] > 0)
-    # OCu = 10·OCp* when k_OCu = k_OCp (MODEL_SPEC §3)
+    # OCu = 10·OCp* when k_OCu = k_OCp (docs/model.md §3)
     np.testing.assert_allclose(s["OCu"], 10 * s["OCp"], rtol=1e-12)
 
 
@@ -63,7 +63,7 @@ def test_signalling_levels_at_0p9():
     assert s["TGFb"] == pytest.approx(8.047e-5, rel=1e-3)
     assert s["RANKL"] == pytest.approx(1.175, rel=1e-3)
     assert s["RANK"] == pytest.approx(0.8557, rel=1e-3)
-    # TGFβ = 4.79838·OCa with P_ext = 0 (MODEL_SPEC §2)
+    # TGFβ = 4.79838·OCa with P_ext = 0 (docs/model.md §2)
     assert s["TGFb"] / cells.steady_state(0.9, prm)[1] == pytest.approx(4.79838, rel=1e-5)
 
 

@@ -1,6 +1,6 @@
 """The kernel tests once more with Taichi's debug mode (bounds-checked array access), in a subprocess.
 
-Out-of-range ndarray indexing reads 0 silently unless ``debug=True`` (TAICHI_NOTES), so one job runs the
+Out-of-range ndarray indexing reads 0 silently unless ``debug=True`` (docs/taichi.md), so one job runs the
 kernel tests that way. Taichi can be initialised only once per process, hence the subprocess.
 """
 import os

@@ -28,7 +28,7 @@ def test_every_public_object_is_documented():
     assert not missing, "undocumented: " + ", ".join(missing)
 
 
-def test_each_model_module_names_its_paper_or_spec_section():
+def test_each_model_module_names_its_paper_or_docs_section():
     for name in ("cells", "turnover", "micromechanics", "beam", "stimulus", "simulation", "calibration",
                  "studies", "scenarios"):
         doc = importlib.import_module(f"taichi_bone.{name}").__doc__

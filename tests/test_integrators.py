@@ -1,4 +1,4 @@
-"""Fixed-substep cell integrators vs the Radau reference (MODEL_SPEC §10.3, §11, §14.4, §14.14)."""
+"""Fixed-substep cell integrators vs the Radau reference (docs/model.md §10.3, §11, §14.4, §14.14)."""
 import math
 
 import numpy as np
@@ -55,24 +55,24 @@ def test_mprk22_is_second_order_against_radau(references, case):
 
 
 @pytest.mark.parametrize("case", ["pth", "disuse"])
-def test_default_dt_accuracy_and_spec_magnitudes(references, case):
+def test_default_dt_accuracy_and_documented_magnitudes(references, case):
     prm, mu, span, y0, ref = references[case]
     dref = ref[4] - y0[4]
     for scheme, tol in (("mprk22", 5e-3), ("rk4", 1e-5)):
         y = CellIntegrator(prm, scheme).advance(y0[None], mu, 0, span, PAPER.numerics.dt_day)
         assert abs(y[0, 4] - y0[4] - dref) < tol * abs(dref), scheme
     if case == "disuse":
-        # MODEL_SPEC §10.3: fbm 0.9 loses 1.82 % of its fbm in 6 months (μ = -0.96, κ = 18)
+        # docs/model.md §10.3: fbm 0.9 loses 1.82 % of its fbm in 6 months (μ = -0.96, κ = 18)
         assert dref / 0.9 * 100 == pytest.approx(-1.82, rel=0.1)
     else:
-        # MODEL_SPEC §10.3: -0.79 %/yr of fbm under PTH 2.954 (first year)
+        # docs/model.md §10.3: -0.79 %/yr of fbm under PTH 2.954 (first year)
         y1 = CellIntegrator(prm).advance(y0[None], mu, 0, YEAR, 0.25)
         assert (y1[0, 4] - 0.9) / 0.9 * 100 == pytest.approx(-0.79, rel=0.1)
         assert dref / 0.9 * 100 / 5 == pytest.approx(-0.79, rel=0.15)  # slower later: -0.71 %/yr over 5 y
 
 
 def test_first_order_euler_is_biased():
-    """si_euler is first order (MODEL_SPEC §11: not acceptable as the default)."""
+    """si_euler is first order (docs/model.md §11: not acceptable as the default)."""
     prm, mu, span = _disuse_case()
     y0 = cells.steady_state(0.9, prm)
     dref = reference.reference_final(y0, prm, span, mu)[4] - 0.9
@@ -121,7 +121,7 @@ def test_nonfinite_state_is_flagged():
 
 
 def test_empty_and_boundary_nodes_stay_finite():
-    """Marrow (fbm = 0), dense bone (fbm = 1) and nearly empty nodes under strong resorption (MODEL_SPEC §11)."""
+    """Marrow (fbm = 0), dense bone (fbm = 1) and nearly empty nodes under strong resorption (docs/model.md §11)."""
     prm = cells.pack_parameters(CONSISTENT, 8.24, 1.07e4, 0.5)
     f0 = np.array([0.0, 1.0, 1e-3, 0.02])
     y0 = cells.steady_state(f0, prm)

@@ -1,4 +1,4 @@
-"""Tests of the Mori-Tanaka micromechanics (MODEL_SPEC §7) and of its Taichi kernel twin."""
+"""Tests of the Mori-Tanaka micromechanics (docs/model.md §7) and of its Taichi kernel twin."""
 import dataclasses
 
 import numpy as np
@@ -9,7 +9,7 @@ from taichi_bone.params import MicromechanicsParams
 
 P0 = MicromechanicsParams()
 
-# MODEL_SPEC §7 table: fbm -> C1111, C1122, C1133, (A2211, A3311), C1111 with the printed shear order,
+# docs/model.md §7 table: fbm -> C1111, C1122, C1133, (A2211, A3311), C1111 with the printed shear order,
 # Ψ_micro/Ψ_tissue
 SPEC_TABLE = [
     (0.00, 2.3000, 2.3000, 2.3000, -0.21439, -0.21348, 2.3000, None),
@@ -43,7 +43,7 @@ def test_hill_isotropic_equals_closed_form_eshelby(nu):
 
 def test_hill_tensor_values_and_structure():
     P = mm.hill_tensor(P0)
-    # MODEL_SPEC §7, recommended c_bm (1/GPa)
+    # docs/model.md §7, recommended c_bm (1/GPa)
     expect = {(1, 1): 0.04369, (2, 2): 0.04833, (1, 2): -0.02046, (3, 3): 0.06651, (4, 4): 0.04223, (5, 5): 0.03987}
     for (i, j), v in expect.items():
         assert P[i, j] == pytest.approx(v, abs=6e-6)
@@ -94,7 +94,7 @@ def test_vectorised_shapes():
     np.testing.assert_allclose(mm.W_micro(f, P0), tab["W_micro_GPa"], rtol=1e-15)
 
 
-def test_spec_table_reproduced():
+def test_documented_table_reproduced():
     f = np.array([row[0] for row in SPEC_TABLE])
     tab = mm.tabulate(f, P0)
     _, A_bm, _ = mm.mori_tanaka(f, P0)

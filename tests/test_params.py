@@ -6,7 +6,7 @@ from taichi_bone import params
 from taichi_bone.errors import BadInput
 
 
-def test_presets_differ_only_where_the_spec_says():
+def test_presets_differ_only_where_the_docs_say():
     p, c = params.preset("paper"), params.preset("consistent")
     assert p.bone.s_f == 100.0 and c.bone.s_f == 1.0
     assert p.hormones.PTH_osteoporosis_pM == 2.954

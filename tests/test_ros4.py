@@ -1,5 +1,5 @@
 """The adaptive Rosenbrock scheme ros4: Jacobian, linear algebra, accuracy against Radau, robustness at the
-bounds, exact steady states (MODEL_SPEC §11; Hairer & Wanner 1996, §IV.7)."""
+bounds, exact steady states (docs/model.md §11; Hairer & Wanner 1996, §IV.7)."""
 import numpy as np
 import pytest
 from taichi_bone.kernels import cells as K

@@ -75,7 +75,7 @@ print(repr(float(y[1, 4])))
 
 def test_kernel_classes_initialise_cpu_float64_for_the_user():
     """A fresh process that launches a kernel without runtime.init() gets the CPU float64 reference runtime (never
-    Taichi's float32 default), the same numbers as this session, and the environment only once it initialises."""
+    Taichi's float32 default), the same numbers as this process, and the environment only once it initialises."""
     env = {k: v for k, v in os.environ.items() if k not in runtime.ENVIRONMENT}
     out = subprocess.run([sys.executable, "-c", _FRESH], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -1,4 +1,4 @@
-"""SCAN_RECIPE checks not covered by test_scan_generator.py: B1, the §7 grey round trip, C7, §5 seed stability.
+"""docs/scans.md checks not covered by test_scan_generator.py: B1, the §7 grey round trip, C7, §5 seed stability.
 
 * B1 (§8.2): Otsu − true cortical porosity, at native 14 µm and (slow) at 7 µm and 2×2-averaged 7 µm.
 * §7: the noisy grey radiograph written as an 8-bit PNG / 16-bit TIFF with its pixel size, loaded by
@@ -102,11 +102,11 @@ def test_fexhip_windows_known_answer():
 def test_b1_otsu_minus_true_porosity_native_14um(scans14, name):
     """B1: Otsu − true cortical porosity at native 14 µm generation, band ±0.1 pts.
 
-    Band used and why: SCAN_RECIPE §8.2 gives B1 = [−0.5, 0] pts at 14 µm, but that band was
+    Band used and why: docs/scans.md §8 gives B1 = [−0.5, 0] pts at 14 µm, but that band was
     measured on a grey image averaged 2×2 from 7 µm (§6.2): its −0.2 pts bias is partial volume of
     sub-pixel pore edges. Native generation stamps the pores at 14 µm, with a PSF (10 µm FWHM) below
     one pixel and noise far below the bone/background contrast, so there is no partial volume and
-    §6.2 reports no systematic bias; the recipe's band for images without it is the 7 µm one, ±0.1.
+    §6.2 reports no systematic bias; the band of docs/scans.md §8 for images without it is the 7 µm one, ±0.1.
     ±0.1 is tighter than [−0.5, 0] on the negative side (a −0.3 bias would mean a broken
     binarisation) and allows a few threshold-edge pixels either way. Measured: 0.000 pts for both
     presets (the binarised and true images are identical in Cortex), so [−0.5, 0] holds too; the
@@ -159,10 +159,10 @@ def test_grey_round_trip_7um_and_b1_young(tmp_path):
     """§7 at 7, 14 and 28 µm from one 7 µm radiograph (young), and B1 at 7 µm and 2×2-averaged 14 µm (~25 s).
 
     * B1 native 7 µm: within ±0.1 pts (measured −0.001).
-    * B1 14 µm, grey averaged 2×2 from 7 µm then Otsu (the recipe's own 14 µm setting): in [−0.5, 0]
-      (measured −0.16; recipe −0.19 to −0.20).
+    * B1 14 µm, grey averaged 2×2 from 7 µm then Otsu (the 14 µm setting of docs/scans.md §8): in [−0.5, 0]
+      (measured −0.16; docs/scans.md: −0.19 to −0.20).
     * F1 at 7 / 14 / 28 µm (measured 0.941 / 0.943 / 0.945).
-    * Porosity at 28 µm (4×4-averaged grey) within 0.5 pts of the 7 µm truth (measured −0.41; recipe
+    * Porosity at 28 µm (4×4-averaged grey) within 0.5 pts of the 7 µm truth (measured −0.41; docs/scans.md:
       4.14 % against 4.53 %).
     """
     s = gen.generate("young", pixel_um=7.0, keep_grey=True)
@@ -189,10 +189,10 @@ def test_grey_round_trip_7um_and_b1_young(tmp_path):
 def test_c7_fexhip_windows_elderly_14um(scans14):
     """C7 (elderly, 14 µm): medians over 0.5 mm windows wholly in Cortex with BV/TV > 0.88.
 
-    Slow tier because SCAN_RECIPE §8.3 puts canal statistics at 14 µm there (the test itself takes
+    Slow tier because docs/scans.md §8 puts canal statistics at 14 µm there (the test itself takes
     < 1 s once the shared 14 µm scans exist). Windows are 36 px = 0.504 mm. Measured (bundled seed 2):
     area fraction 5.4 %, 7.9 canals/mm², mean canal area 2,450 µm², axes 63.6 / 47.3 µm over 486
-    windows (recipe at 7 µm: 5.4 %, 8.1 /mm², 2,575 µm², 64 / 47 µm).
+    windows (docs/scans.md at 7 µm: 5.4 %, 8.1 /mm², 2,575 µm², 64 / 47 µm).
     """
     s = scans14["elderly"]
     w = measure.fexhip_windows(s.bone, s.cortex, s.pixel_mm)
@@ -211,7 +211,7 @@ def test_c7_fexhip_windows_elderly_14um(scans14):
 @pytest.mark.parametrize("pixel_um", [20.0, 28.0])
 @pytest.mark.parametrize("name", ["young", "elderly"])
 def test_seed_stable_across_resolutions(scans14, name, pixel_um):
-    """Same seed at 14 µm and at 20 / 28 µm (SCAN_RECIPE §5 suggested acceptance).
+    """Same seed at 14 µm and at 20 / 28 µm (docs/scans.md §5 suggested acceptance).
 
     * Masks M, Med, Cortex: the 14 µm mask read at the coarse pixel centres differs from the coarse
       mask only on the coarse mask's boundary pixels (3×3 neighbourhood not uniform), and there on at

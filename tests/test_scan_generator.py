@@ -1,4 +1,4 @@
-"""Synthetic microradiograph generator: SCAN_RECIPE §8 checklist, randomness (§5), assets (§6.2)."""
+"""Synthetic microradiograph generator: docs/scans.md §8 checklist, randomness (§5), assets (§6.2)."""
 import filecmp
 
 import numpy as np
@@ -267,7 +267,7 @@ def test_loading_the_png_gives_the_generators_fbm(assets14):
 
 @pytest.mark.slow
 def test_canal_statistics_14um(assets14):
-    """C1–C6 at 14 µm (SCAN_RECIPE §8.2; canal statistics only at <= 14 µm)."""
+    """C1–C6 at 14 µm (docs/scans.md §8; canal statistics only at <= 14 µm)."""
     scans, _ = assets14
     y = measure.pores(scans["young"])
     assert 13.5 <= y["density_per_mm2"] <= 25

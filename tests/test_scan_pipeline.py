@@ -1,4 +1,4 @@
-"""Scan → fbm pipeline (MODEL_SPEC §12, P §2.5): synthetic shapes with known answers, loaders, frame, errors."""
+"""Scan → fbm pipeline (docs/model.md §12, P §2.5): synthetic shapes with known answers, loaders, frame, errors."""
 import json
 
 import imageio.v3 as iio

@@ -1,4 +1,4 @@
-"""Coupled simulation on the bundled young scan, `paper` preset (issue 5 'Must show').
+"""Coupled simulation on the bundled young scan, `paper` preset (the paper's scenarios).
 
 These runs are real 40-year simulations of ~900 RVEs; each takes seconds on 2 CPU cores.
 """
@@ -67,7 +67,7 @@ def test_consistent_preset_recalibrates_itself(young):
     c = preset("consistent")
     pth = calibration.calibrate_pth(young, c)
     kap = calibration.calibrate_kappa(young, c, kind="micro")
-    # MODEL_SPEC §10.2 quotes 8.24 pM and 1.07e4 pM/day on its synthetic section; the geometry differs.
+    # docs/model.md §10.2 quotes 8.24 pM and 1.07e4 pM/day on its synthetic section; the geometry differs.
     assert 4.0 < pth.fitted < 20.0 and abs(pth.achieved - 0.01) < 1e-4
     assert 2e3 < kap.fitted < 1e5 and abs(kap.achieved - 0.018) < 2e-4
     assert pth.preset == "consistent"
@@ -122,7 +122,7 @@ def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):
     n_hi = int(sim.n_unstable_start()[0])
     (lo0, hi0), (lo1, hi1) = instability_bands(paper)          # computed from the Jacobian
     assert hi0 == pytest.approx(1.05e-3, rel=0.05) and lo1 == pytest.approx(0.9807, abs=5e-4) and hi1 == 1.0
-    assert n_hi == int((sim.fbm0 > lo1).sum()) > int((sim.fbm0 > 0.985).sum())   # the spec's 0.985 misses some
+    assert n_hi == int((sim.fbm0 > lo1).sum()) > int((sim.fbm0 > 0.985).sum())   # an edge at 0.985 would miss some
     assert sim.n_unstable_low_start()[0] == int(((sim.fbm0 > 0) & (sim.fbm0 < hi0)).sum())
     capped = Simulation(young, [paper], scenarios.osteoporosis(1.0), fbm_cap=0.98)
     assert capped.fbm0.max() <= 0.98
@@ -145,7 +145,7 @@ def _fd_max_real_eig(f, prm):
 
 
 def test_steady_state_stability_bands_of_the_paper_preset():
-    """Jacobian eigenvalues at the calibrated steady state: unstable above ~0.98 (MODEL_SPEC §11) and, found
+    """Jacobian eigenvalues at the calibrated steady state: unstable above ~0.98 (docs/model.md §11) and, found
     here, for 0 < fbm < ~1e-3 (the beta dome's infinite slope at 0+); stable in between; s_f = 1 is stable
     except for a band below ~1e-5."""
     from taichi_bone import cells

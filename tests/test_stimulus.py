@@ -1,4 +1,4 @@
-"""Mechanical stimulus and coupling (MODEL_SPEC §9): NumPy formulas and their Taichi twins."""
+"""Mechanical stimulus and coupling (docs/model.md §9): NumPy formulas and their Taichi twins."""
 import numpy as np
 import pytest
 from taichi_bone.kernels import stimulus as kst

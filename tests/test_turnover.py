@@ -1,4 +1,4 @@
-"""Turnover dome χ_BV(fbm): coefficients computed from the constraints (MODEL_SPEC §5.1, §5.2, §5.4, §14.1)."""
+"""Turnover dome χ_BV(fbm): coefficients computed from the constraints (docs/model.md §5.1, §5.2, §5.4, §14.1)."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""Scan → initial fbm field (MODEL_SPEC §12, P §2.5) and the seeded synthetic microradiograph (SCAN_RECIPE).
+"""Scan → initial fbm field (docs/model.md §12, P §2.5) and the seeded synthetic microradiograph (docs/scans.md).
 
 Public API:
 

@@ -1,12 +1,12 @@
-"""Anatomical frame of a scan and the model node grid (MODEL_SPEC §1, §12 step 6; SCAN_RECIPE §2).
+"""Anatomical frame of a scan and the model node grid (docs/model.md §1, §12 step 6; docs/scans.md §2).
 
 Three frames:
 
 * **image plane** (u, v) in mm about an origin: u along the column index (right), v against the
   row index (up);
-* **anatomical frame** of the generator (SCAN_RECIPE §2): y_a mediolateral (+lateral), z_a
+* **anatomical frame** of the generator (docs/scans.md §2): y_a mediolateral (+lateral), z_a
   anteroposterior (+anterior);
-* **model frame** (MODEL_SPEC §1, ``taichi_bone.section``): y antero-posterior (+anterior), z
+* **model frame** (docs/model.md §1, ``taichi_bone.section``): y antero-posterior (+anterior), z
   medio-lateral (+lateral). So ``y_model = z_a`` and ``z_model = y_a``.
 
 An :class:`Orientation` maps the image plane to the anatomical frame: first an optional mirror
@@ -124,7 +124,7 @@ def coerce_orientation(orientation, file_frame: dict | None = None):
 
 
 def estimate_orientation(mask: np.ndarray, pixel_mm: float) -> tuple[Orientation, dict]:
-    """Antero-posterior direction from the section's shape moments (MODEL_SPEC §12 step 6).
+    """Antero-posterior direction from the section's shape moments (docs/model.md §12 step 6).
 
     A femoral midshaft is nearly round (pilastric index ≈ 100–110), so its second-moment principal
     axes are ill-conditioned and can point anywhere. What marks the AP axis is the asymmetry: the
@@ -181,7 +181,7 @@ def pixel_to_model(rows, cols, origin_rc, pixel_mm: float, orientation: Orientat
 def node_grid(mask: np.ndarray, pixel_mm: float, spacing_mm: float, origin_rc, orientation: Orientation):
     """Model nodes at integer multiples of ``spacing_mm`` about the origin, kept inside ``mask``.
 
-    A node is inside when its nearest pixel is in the mask (SCAN_RECIPE §2 "Grid"). Returns
+    A node is inside when its nearest pixel is in the mask (docs/scans.md §2 "Grid"). Returns
     ``(y0_mm, z0_mm, inside (ny, nz) bool, rows (ny, nz), cols (ny, nz))`` cropped to the bounding
     box of the inside nodes.
     """

@@ -1,7 +1,7 @@
-"""Seeded synthetic microradiograph of a human femur midshaft (SCAN_RECIPE §4–§6).
+"""Seeded synthetic microradiograph of a human femur midshaft (docs/scans.md §4–§6).
 
 Stands in for the paper's microradiograph (P §2.5, Fig. 5a; 21-year-old donor, 7 µm pixels),
-which may not be shipped. Steps (SCAN_RECIPE §4.1):
+which may not be shipped. Steps (docs/scans.md §4.1):
 
 1. periosteal polar contour r_p(θ) (ellipse + random harmonics + trigonal term + linea aspera);
 2. endosteal contour (offset ellipse + harmonics); ``M``, ``Med``, ``Cortex``;
@@ -14,7 +14,7 @@ which may not be shipped. Steps (SCAN_RECIPE §4.1):
 8. fbm by the 2 mm disk average restricted to ``M`` and 9. cubic sampling on the model grid
    (shared with the loader: :mod:`taichi_bone.scan.imageops`).
 
-Randomness (SCAN_RECIPE §5): one ``SeedSequence(seed)`` with named child streams (contour, sites,
+Randomness (docs/scans.md §5): one ``SeedSequence(seed)`` with named child streams (contour, sites,
 attributes, fields, noise); no global RNG, no Taichi RNG. Point processes and noise lattices do
 not depend on the pixel size; only the detector noise does.
 """
@@ -35,11 +35,11 @@ from taichi_bone.scan.pngio import write_png_1bit
 from taichi_bone.scan.presets import GENERATOR_VERSION, PIXEL_UM_RANGE, ScanParams, scan_preset
 from taichi_bone.section import Section
 
-#: Named child streams of the seed (SCAN_RECIPE §5); the numbers are spawn keys and never change.
+#: Named child streams of the seed (docs/scans.md §5); the numbers are spawn keys and never change.
 STREAMS = {"contour": 0, "sites": 1, "attributes": 2, "fields": 3, "noise": 4, "ct": 5}
 
-LATTICE_MM = 0.025          # fixed lattice for the distance transforms (s, d_m), SCAN_RECIPE §6.1
-A_VK_MM2 = 1.9e-3           # expected Volkmann channel area (SCAN_RECIPE §4 step 5)
+LATTICE_MM = 0.025          # fixed lattice for the distance transforms (s, d_m), docs/scans.md §6.1
+A_VK_MM2 = 1.9e-3           # expected Volkmann channel area (docs/scans.md §4 step 5)
 RC_D_RANGE = (0.150, 0.300)  # resorption cavity diameter (mm)
 
 
@@ -67,7 +67,7 @@ def _harmonic_ellipse(th, a, b, amp, phase):
 
 
 class Anatomy:
-    """Analytic contours of one preset and seed (SCAN_RECIPE §4 steps 1–2), in the generator frame (mm).
+    """Analytic contours of one preset and seed (docs/scans.md §4 steps 1–2), in the generator frame (mm).
 
     y is mediolateral (+lateral), z anteroposterior (+anterior); with ``params.mirror`` the
     section is the other side (y → −y).
@@ -100,7 +100,7 @@ class Anatomy:
             raise BadInput("the endosteal contour leaves the periosteal one; shrink a_m, b_m or the endosteal offset")
 
     def r_periosteal(self, th):
-        """r_p(θ) (mm), θ = atan2(z, y) in the unmirrored frame (SCAN_RECIPE §4 step 1)."""
+        """r_p(θ) (mm), θ = atan2(z, y) in the unmirrored frame (docs/scans.md §4 step 1)."""
         p = self.p
         r = _harmonic_ellipse(th, p.a_ml, p.b_ap, self.amp, self.phase)
         r = r + p.a3_tri * np.cos(3 * (th + np.pi / 2))
@@ -108,7 +108,7 @@ class Anatomy:
         return r
 
     def r_endosteal(self, th):
-        """Endosteal radius about the centre (0, offset) (SCAN_RECIPE §4 step 2)."""
+        """Endosteal radius about the centre (0, offset) (docs/scans.md §4 step 2)."""
         return _harmonic_ellipse(th, self.p.a_m, self.p.b_m, self.e_amp, self.e_phase)
 
     def _unmirror(self, y):
@@ -170,7 +170,7 @@ class DepthLattice:
 
 
 def porosity_cortex(p: ScanParams, s, theta):
-    """Target porosity in the cortex (SCAN_RECIPE §4 step 4): P₀ + (P_base(s) − P₀)·A(θ)·smoothstep(s/0.05)."""
+    """Target porosity in the cortex (docs/scans.md §4 step 4): P₀ + (P_base(s) − P₀)·A(θ)·smoothstep(s/0.05)."""
     p0 = p.knots_p[0]
     base = np.interp(s, p.knots_s, p.knots_p)
     def g(d):
@@ -180,7 +180,7 @@ def porosity_cortex(p: ScanParams, s, theta):
 
 
 def porosity_medulla(p: ScanParams, d_m):
-    """Medulla: P = 1 − (1 − P_end)(1 − smoothstep(d_m/w_m)) (SCAN_RECIPE §4 step 4)."""
+    """Medulla: P = 1 − (1 − P_end)(1 − smoothstep(d_m/w_m)) (docs/scans.md §4 step 4)."""
     return 1.0 - (1.0 - p.knots_p[-1]) * (1.0 - _smoothstep(d_m / p.w_m))
 
 
@@ -232,7 +232,7 @@ class Sites:
 
 
 def draw_sites(p: ScanParams, anat: Anatomy, depth: DepthLattice) -> Sites:
-    """Canal, cavity and Volkmann sites (SCAN_RECIPE §4 step 5), independent of the pixel size."""
+    """Canal, cavity and Volkmann sites (docs/scans.md §4 step 5), independent of the pixel size."""
     rng = stream(p.seed, "sites")
     box = anat.r_max + 0.01
     n_draw = int(round(3 * (2 * box) ** 2 / p.r_min ** 2))
@@ -362,7 +362,7 @@ def stamp_capsules(n: int, h: float, y0, z0, y1, z1, half_width):
 
 
 def lattice_field(seed: int, index: int, sigma_mm: float, half_width_mm: float):
-    """Unit-variance Gaussian-filtered white noise on the fixed lattice of spacing σ/4 (SCAN_RECIPE §5).
+    """Unit-variance Gaussian-filtered white noise on the fixed lattice of spacing σ/4 (docs/scans.md §5).
 
     Returns (field (m, m) float64, spacing, K) with node (i, j) at y = (j − K)·Δ, z = (K − i)·Δ.
     """
@@ -383,7 +383,7 @@ def sample_lattice(spline_coeffs: np.ndarray, d: float, k: int, y, z) -> np.ndar
 
 
 class NoiseFields:
-    """G (two scales), G₂ and S of SCAN_RECIPE §4 step 6, each evaluable anywhere in the FOV."""
+    """G (two scales), G₂ and S of docs/scans.md §4 step 6, each evaluable anywhere in the FOV."""
 
     def __init__(self, p: ScanParams):
         hw = p.fov_mm / 2
@@ -412,7 +412,7 @@ class NoiseFields:
 
 @dataclass
 class SyntheticScan:
-    """Everything one generator run produces (SCAN_RECIPE §4 step 10). Arrays in the image layout.
+    """Everything one generator run produces (docs/scans.md §4 step 10). Arrays in the image layout.
 
     Attributes:
         params: the ScanParams; pixel_um: pixel size (µm); n: image side (px).
@@ -491,7 +491,7 @@ def _check_pixel(pixel_um) -> float:
 
 def generate(preset: str | ScanParams = "young", seed: int | None = None, pixel_um: float = 14.0,
              spacing_mm: float = 0.8, keep_grey: bool = True) -> SyntheticScan:
-    """Generate one synthetic microradiograph and its fbm field (SCAN_RECIPE §4).
+    """Generate one synthetic microradiograph and its fbm field (docs/scans.md §4).
 
     Args:
         preset: 'young', 'elderly' or a ScanParams.

@@ -1,6 +1,6 @@
-"""Image operations of the scan → fbm pipeline (MODEL_SPEC §12, P §2.5, SCAN_RECIPE §4 steps 7–9, §7).
+"""Image operations of the scan → fbm pipeline (docs/model.md §12, P §2.5, docs/scans.md §4 steps 7–9, §7).
 
-* Otsu threshold on a 256-bin histogram (MODEL_SPEC §12 step 2).
+* Otsu threshold on a 256-bin histogram (docs/model.md §12 step 2).
 * Sub-periosteal mask ``M``: largest bone component, morphological closing, hole filling (step 3).
 * The 2 mm disk average restricted to ``M`` (step 4, P §2.5):
   ``fbm(p) = Σ_{q∈D(p)} B(q) M(q) / Σ_{q∈D(p)} M(q)``, by two FFT convolutions; the denominator
@@ -130,7 +130,7 @@ def periosteal_mask(bone: np.ndarray, pixel_mm: float, closing_mm: float = 0.4) 
     """Sub-periosteal mask ``M``: closing (disk of ``closing_mm``) + hole filling of the largest component.
 
     The closing seals periosteal breaks (pores cut by the periosteal surface); hole filling adds
-    the marrow cavity and the pores (MODEL_SPEC §12 step 3). The morphological operations are
+    the marrow cavity and the pores (docs/model.md §12 step 3). The morphological operations are
     thresholded FFT disk convolutions, exact for a pixel disk. Raises BadInput when ``M`` touches
     the image border (a cropped section).
     """
@@ -157,7 +157,7 @@ def periosteal_mask(bone: np.ndarray, pixel_mm: float, closing_mm: float = 0.4) 
 
 
 def disk_radius_px(pixel_mm: float, radius_mm: float = 1.0) -> int:
-    """Radius in pixels of the averaging disk: round(radius/h) (SCAN_RECIPE §4 step 8)."""
+    """Radius in pixels of the averaging disk: round(radius/h) (docs/scans.md §4 step 8)."""
     return int(round(radius_mm / pixel_mm))
 
 
@@ -178,7 +178,7 @@ def fbm_field(bone: np.ndarray, mask: np.ndarray, pixel_mm: float, radius_mm: fl
         pixel_mm: pixel size (mm).
     Returns:
         (H, W) float64, ``num/den`` clipped to [0, 1] inside ``mask``, NaN outside, with
-        ``num = (B∧M) ⊛ D`` and ``den = M ⊛ D`` (MODEL_SPEC §12 step 4).
+        ``num = (B∧M) ⊛ D`` and ``den = M ⊛ D`` (docs/model.md §12 step 4).
     """
     check_image_fits_disk(bone.shape, pixel_mm, radius_mm)
     if not mask.any():
@@ -230,11 +230,11 @@ def _keys(x: np.ndarray, a: float = -0.5) -> np.ndarray:
 
 
 def sample_cubic(field: np.ndarray, inside: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Bicubic (Keys) samples of a pixel field at fractional (row, col) positions (MODEL_SPEC §12 step 5).
+    """Bicubic (Keys) samples of a pixel field at fractional (row, col) positions (docs/model.md §12 step 5).
 
     Where the 4×4 stencil leaves ``inside`` (near the periosteum), the sample falls back to the
     bilinear weights of the inside pixels among the 2×2 neighbours, renormalised, and if none
-    is inside to the nearest inside pixel of the stencil (SCAN_RECIPE §4 step 9): a node inside
+    is inside to the nearest inside pixel of the stencil (docs/scans.md §4 step 9): a node inside
     the mask never gets NaN. Returns (n,) float64 clipped to [0, 1].
     """
     rows = np.asarray(rows, float)

@@ -1,4 +1,4 @@
-"""Reading scans and ready-made fbm grids (MODEL_SPEC §12 step 1, SCAN_RECIPE §7).
+"""Reading scans and ready-made fbm grids (docs/model.md §12 step 1, docs/scans.md §7).
 
 * Scan images: any grey image imageio reads (PNG, TIFF incl. 16-bit, BMP, ...); colour is
   converted to grey (ITU-R 601 luma), alpha dropped. The pixel size comes from the argument, else

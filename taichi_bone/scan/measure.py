@@ -1,4 +1,4 @@
-"""Measurements of a synthetic section for the SCAN_RECIPE §8 validation checklist (definitions of §8.1).
+"""Measurements of a synthetic section for the docs/scans.md §8 validation checklist (definitions of §8.1).
 
 All functions take a :class:`~taichi_bone.scan.generator.SyntheticScan` (image layout, generator
 frame: y mediolateral +lateral, z anteroposterior +anterior) and return plain floats / dicts.
@@ -11,7 +11,7 @@ from scipy import ndimage, stats
 
 
 def crofton_perimeter(mask: np.ndarray, pixel_mm: float) -> float:
-    """Crofton estimate with 4 directions: L = ½·(π/4)·Σ_d N_d·δ_d (SCAN_RECIPE §8.1)."""
+    """Crofton estimate with 4 directions: L = ½·(π/4)·Σ_d N_d·δ_d (docs/scans.md §8)."""
     m = mask.astype(np.int8)
     n0 = np.count_nonzero(np.diff(m, axis=1))
     n90 = np.count_nonzero(np.diff(m, axis=0))
@@ -122,7 +122,7 @@ def fbm_stats(scan) -> dict:
 
 
 def checklist(scan, canals: bool = True) -> dict:
-    """All SCAN_RECIPE §8.2 measurements of one scan."""
+    """All docs/scans.md §8 measurements of one scan."""
     out = {"geometry": geometry(scan), "porosity": porosity(scan), "fbm": fbm_stats(scan)}
     if canals:
         out["pores"] = pores(scan)
@@ -131,7 +131,7 @@ def checklist(scan, canals: bool = True) -> dict:
 
 
 # ---------------------------------------------------------------- images other than the generator's own
-# (SCAN_RECIPE §7 loader round trips, B1 and §5 seed stability); a pixel grid is given by its shape, its
+# (docs/scans.md §7 loader round trips, B1 and §5 seed stability); a pixel grid is given by its shape, its
 # pixel size and the (row, col) position of the generator's origin.
 
 
@@ -148,7 +148,7 @@ def generator_origin_rc(n: int, factor: int = 1) -> tuple[float, float]:
 def block_average(img: np.ndarray, factor: int) -> np.ndarray:
     """Mean over ``factor × factor`` pixel blocks (trailing rows/columns that do not fill a block are dropped).
 
-    Emulates a coarser scan of the same object (SCAN_RECIPE §6.2). Returns (H//factor, W//factor) float64.
+    Emulates a coarser scan of the same object (docs/scans.md §6.2). Returns (H//factor, W//factor) float64.
     """
     k = int(factor)
     if k < 1:
@@ -166,7 +166,7 @@ def masks_on_grid(anatomy, shape, pixel_mm: float, origin_rc) -> tuple[np.ndarra
 
 
 def cortical_porosity(bone: np.ndarray, cortex: np.ndarray) -> float:
-    """Whole-cortex porosity 1 − bone/pixels inside ``cortex`` (SCAN_RECIPE §8.1), as a fraction."""
+    """Whole-cortex porosity 1 − bone/pixels inside ``cortex`` (docs/scans.md §8), as a fraction."""
     return float(1.0 - np.count_nonzero(bone & cortex) / np.count_nonzero(cortex))
 
 
@@ -206,7 +206,7 @@ def _component_shapes(lab: np.ndarray, n: int):
 
 def fexhip_windows(bone: np.ndarray, cortex: np.ndarray, pixel_mm: float, window_mm: float = 0.5,
                    bvtv_min: float = 0.88, min_deq_um: float = 10.0) -> dict:
-    """FEXHIP-like window statistics (SCAN_RECIPE §8.1, C7 of §8.2).
+    """FEXHIP-like window statistics (docs/scans.md §8, C7 of §8.2).
 
     The image is tiled from its top-left corner with square windows of ``round(window_mm/h)`` pixels.
     Windows lying wholly in ``cortex`` with BV/TV > ``bvtv_min`` are kept. In each, the interior canals

@@ -1,4 +1,4 @@
-"""Scan → initial bone volume fraction field fbm(y, z, 0) on the model grid (MODEL_SPEC §12, P §2.5).
+"""Scan → initial bone volume fraction field fbm(y, z, 0) on the model grid (docs/model.md §12, P §2.5).
 
 Stages: read (loader) → optional smoothing → binarisation (Otsu / fixed level / already binary)
 → sub-periosteal mask M → 2 mm disk average restricted to M → bicubic sampling on the model
@@ -97,7 +97,7 @@ FBM_ROUNDOFF = 2e-6
 MAX_MARROW_FLOOR = 0.05
 
 def binarise(img: np.ndarray, threshold="otsu", bone_bright: bool = True, mask: np.ndarray | None = None):
-    """Bone mask from a grey image (MODEL_SPEC §12 step 2). Returns (bone (H, W) bool, level or None).
+    """Bone mask from a grey image (docs/model.md §12 step 2). Returns (bone (H, W) bool, level or None).
 
     ``threshold``: 'otsu' (256-bin Otsu; with ``mask`` it is computed inside the mask), a number
     (bone = value >= level, in the image's units) or 'binary' (image already two-valued).
@@ -292,7 +292,7 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
             closing_mm: float = 0.4, mask: np.ndarray | None = None, fbm_method: str = "auto",
             section_width_mm=SECTION_WIDTH_MM, disk_diameter_mm: float = 2.0, origin=None, slice_index=None,
             side=None, point=None, references: References | None = None):
-    """Scan (file or array) → (Section on the model grid, Stages) (MODEL_SPEC §12; docs/scans.md §7).
+    """Scan (file or array) → (Section on the model grid, Stages) (docs/model.md §12; docs/scans.md §7).
 
     Args:
         scan: image path (PNG/TIFF/BMP, multi-page TIFF, DICOM file or series folder) or a 2-D array
@@ -363,7 +363,7 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
     if img.dtype != bool and smoothing_um > 0:
         img = ndimage.gaussian_filter(img, smoothing_um / hum)
 
-    # binarisation and M (MODEL_SPEC §12 steps 2-3; SCAN_RECIPE §7: Otsu on the image, then inside M)
+    # binarisation and M (docs/model.md §12 steps 2-3; docs/scans.md §7: Otsu on the image, then inside M)
     bone0, t0 = binarise(img, threshold, bone_bright)
     if not bone0.any():
         raise BadInput("no bone was found: no pixel is above the threshold; check the threshold and bone_bright")
@@ -380,7 +380,7 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
         m = imageops.periosteal_mask(bone0, h, closing_mm)
     inside = img[m] if img.dtype != bool else None
     if threshold == "otsu" and inside is not None and inside.max() > inside.min():
-        bone, t = binarise(img, "otsu", bone_bright, mask=m)   # second Otsu inside M (SCAN_RECIPE §7)
+        bone, t = binarise(img, "otsu", bone_bright, mask=m)   # second Otsu inside M (docs/scans.md §7)
     else:
         bone, t = bone0, t0
     bone &= m

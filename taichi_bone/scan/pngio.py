@@ -1,4 +1,4 @@
-"""Minimal PNG writer/reader for the scan pipeline (SCAN_RECIPE §6.2).
+"""Minimal PNG writer/reader for the scan pipeline (docs/scans.md §6.2).
 
 The generator writes its binarised image as a 1-bit grey PNG with a ``pHYs`` chunk (pixel size)
 and a ``tEXt`` chunk (keyword ``taichi_bone``, JSON with seed, preset, generator version, pixel

@@ -1,6 +1,6 @@
-"""Parameters of the synthetic femur-midshaft microradiograph (SCAN_RECIPE §4.0).
+"""Parameters of the synthetic femur-midshaft microradiograph (docs/scans.md §4.0).
 
-One frozen dataclass holds every number of the recipe's preset table; the two bundled presets
+One frozen dataclass holds every number of the preset table of docs/scans.md §4.0; the two bundled presets
 ``young`` (21 y, the paper's input, P §2.5) and ``elderly`` (≈ 89 y, cf. P Fig. 5d) are named
 values of it. Lengths are in mm unless the field name says ``um`` (µm).
 """
@@ -14,15 +14,15 @@ from taichi_bone.errors import BadInput
 
 GENERATOR_VERSION = "1.0"
 
-#: Allowed pixel sizes for generation (µm), SCAN_RECIPE §6.2.
+#: Allowed pixel sizes for generation (µm), docs/scans.md §6.2.
 PIXEL_UM_RANGE = (5.0, 40.0)
 
 
 @dataclass(frozen=True)
 class ScanParams:
-    """All parameters of one synthetic section (SCAN_RECIPE §4.0, §4.1).
+    """All parameters of one synthetic section (docs/scans.md §4.0, §4.1).
 
-    Attributes are named after the recipe's symbols; ``*_um`` fields are in µm, all other lengths
+    Attributes are named after the symbols of docs/scans.md §4.0; ``*_um`` fields are in µm, all other lengths
     in mm and all porosities / fractions dimensionless in [0, 1].
     """
 
@@ -58,7 +58,7 @@ class ScanParams:
     psf_fwhm_um: float = 10.0
     noise_sigma: float = 0.06
     background_grey: float = 0.08
-    mirror: bool = False                    # True: the other side (y -> -y), SCAN_RECIPE §2
+    mirror: bool = False                    # True: the other side (y -> -y), docs/scans.md §2
 
     def __post_init__(self):
         def need(cond, msg):
