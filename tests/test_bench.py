@@ -114,7 +114,7 @@ def test_quick_report_contents(quick_report):
         assert k["flops"] == sum(counts.values()) and k["predicted_ns"] > 0 and k["measured_ns"] > 0
     g = s["grid"]
     assert set(g["steps_per_rve_year"]) == {"0.8", "0.4"} and all(v > 0 for v in g["steps_per_rve_year"].values())
-    assert len(report["targets"]) == 8 and all(not t["applies"] for t in report["targets"])
+    assert len(report["targets"]) == 11 and all(not t["applies"] for t in report["targets"])
     # end to end: every phase of the breakdown is there, and the phases add up to the process's wall
     e2e = s["e2e"]
     assert "no_pictures" not in e2e           # quick mode: the fine-grid run is the one without pictures

@@ -275,14 +275,10 @@ def test_external_kill_9_at_a_random_interval_then_resume(tmp_path):
     at = random.SystemRandom().randint(2, n - 2)
     proc = subprocess.Popen([str(Path(sys.executable).with_name("taichi-bone")), *run, "--out", str(cut)])
     try:
-        while proc.poll() is None:
-            try:
-                with netCDF4.Dataset(cut / "result.nc") as ds:
-                    ds.set_auto_mask(False)
-                    if int(np.isfinite(ds["time_day"][:]).sum()) >= at:
-                        break
-            except (OSError, RuntimeError, IndexError):
-                pass
+        while proc.poll() is None:          # series.csv gains a row per interval, after the interval is on disk
+            series = cut / "series.csv"
+            if series.is_file() and len(series.read_text().splitlines()) - 1 >= at:
+                break
             time.sleep(0.002)
         proc.send_signal(signal.SIGKILL)
     finally:

@@ -12,6 +12,8 @@ Porosity differences are in percentage points (pts) throughout.
 """
 import numpy as np
 import pytest
+
+pytestmark = pytest.mark.slow   # the extra checklist: 14 um scans of both presets, seconds each
 from PIL import Image
 
 from taichi_bone.scan import generator as gen

@@ -163,6 +163,7 @@ def test_node_path_matches_field(young20):
 # ------------------------------------------------------------------ randomness and resolution (§5)
 
 
+@pytest.mark.slow
 def test_same_seed_same_output_and_seeds_differ():
     a = gen.generate("young", pixel_um=40.0, keep_grey=True)
     b = gen.generate("young", pixel_um=40.0, keep_grey=True)
@@ -255,6 +256,7 @@ def test_assets_regenerate_bit_for_bit(assets14):
         assert bundled_scan_path(name).stat().st_size < 150_000
 
 
+@pytest.mark.slow
 def test_loading_the_png_gives_the_generators_fbm(assets14):
     scans, d = assets14
     s = scans["young"]

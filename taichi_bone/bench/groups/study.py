@@ -4,7 +4,7 @@ time of the bundled sensitivity study.
 The work of ``study`` is the bundled sensitivity study's (40-year osteoporosis with micro feedback on the young
 section at 0.8 mm, its ten parameters and ranges) as a 512-run Latin hypercube, so that every run costs what a
 run of that study costs; it runs once in one process (one Taichi runtime with every core, K-batched) and once on
-a LocalCluster of single-threaded workers. Quick: 64 runs of 2 years on the 1.6 mm grid.
+a LocalCluster of single-threaded workers. Quick: 16 runs of 2 years on the 1.6 mm grid.
 """
 from __future__ import annotations
 
@@ -64,7 +64,8 @@ def study_targets(s: dict, quick: bool) -> list:
 @benchmark_group("study", targets=study_targets)
 def study(ctx: Context, n_runs: int | None = None, chunk: int = CHUNK) -> tuple[list, dict]:
     """Runs per second of a 512-run study in one process and on a LocalCluster; overhead; parallel efficiency."""
-    n = n_runs or (64 if ctx.quick else 512)
+    n = n_runs or (16 if ctx.quick else 512)
+    chunk = min(chunk, 8) if ctx.quick else chunk
     rt = runtime.current()
     cores = execute.cpu_count()
     spec = load_study(text=lhs_variant(n, ctx.quick))
@@ -107,18 +108,19 @@ def gsa_targets(s: dict, quick: bool) -> list:
 
 @benchmark_group("study-gsa", targets=gsa_targets)
 def study_gsa(ctx: Context) -> tuple[list, dict]:
-    """The wall time of the bundled sensitivity study (quick: its design at N = 8 on 2 years at 1.6 mm)."""
+    """The wall time of the bundled sensitivity study (quick: its design at N = 2 on 2 years at 1.6 mm, in this
+    process)."""
     text = gsa_path().read_text()
     if ctx.quick:
         doc = tomllib.loads(text)
-        doc["design"]["N"] = 8
+        doc["design"]["N"] = 2
         doc["run"]["spacing_mm"], doc["run"]["duration_years"] = 1.6, 2.0
         doc["study"]["times_years"] = [1.0]
         text = config._dump_toml(doc)
     spec = load_study(text=text)
     with tempfile.TemporaryDirectory() as tmp:
         load0 = _load()
-        s = run_study(spec, Path(tmp) / "gsa", progress=False)
+        s = run_study(spec, Path(tmp) / "gsa", workers=0 if ctx.quick else None, progress=False)
     row = ctx.row(f"bundled sensitivity study ({s['runs']} runs)", spacing_mm=spec.base.run.spacing_mm,
                   run_s=s["wall_s"], metric="study wall", value=s["wall_s"], unit="s",
                   note=f"{s['workers']} workers", loadavg=load0 + _load(), runs=s["runs"], workers=s["workers"])
