@@ -13,12 +13,13 @@ Porosity differences are in percentage points (pts) throughout.
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.slow   # the extra checklist: 14 um scans of both presets, seconds each
 from PIL import Image
 
 from taichi_bone.scan import generator as gen
 from taichi_bone.scan import measure
 from taichi_bone.scan.pipeline import prepare
+
+pytestmark = pytest.mark.slow   # the extra checklist: 14 um scans of both presets, seconds each
 
 F1_BAND = {"young": (0.92, 0.96), "elderly": (0.75, 0.85)}
 
