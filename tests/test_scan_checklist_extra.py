@@ -12,7 +12,6 @@ Porosity differences are in percentage points (pts) throughout.
 """
 import numpy as np
 import pytest
-
 from PIL import Image
 
 from taichi_bone.scan import generator as gen
