@@ -9,9 +9,9 @@ and the fbm equation with s_f), the closed-form calibrated sources OCu/OBu at th
 docs/model.md §5.3), the right-hand side of the clipped dynamics (:func:`rhs`) and its Jacobian (:func:`jacobian`).
 """
 import taichi as ti
-from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
 
 from taichi_bone import cells as C
+from taichi_bone.kernels.stimulus import beta_rankl_mech, p_obp_mech
 
 vec5 = ti.types.vector(5, ti.f64)
 mat5 = ti.types.matrix(5, 5, ti.f64)

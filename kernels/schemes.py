@@ -19,8 +19,8 @@ limit, stops that RVE at its last good state and sets ``flags[i] = 8·substep + 
 :data:`FLAG_NONFINITE`, :data:`FLAG_NEGATIVE`, :data:`FLAG_STIFF`).
 """
 import taichi as ti
-from taichi_bone.kernels.cells import load_rve, mat5, prod_dest, rhs, rhs_and_jacobian, vec5
 
+from taichi_bone.kernels.cells import load_rve, mat5, prod_dest, rhs, rhs_and_jacobian, vec5
 from taichi_bone.schemes import SCHEMES
 
 #: the kernels' compile-time code of every scheme (from the registry)

@@ -246,9 +246,8 @@ def _on_cuda() -> bool:
 
 def test_reduction_order_is_fixed_chunks():
     """The kernel sums each fixed chunk serially, then the chunks serially: emulate that order in Python."""
-    from taichi_bone.kernels import mechanics as km
-
     from taichi_bone import runtime
+    from taichi_bone.kernels import mechanics as km
 
     if runtime.current().arch != "cpu":
         pytest.skip("bitwise emulation assumes no FMA contraction (CPU backend)")

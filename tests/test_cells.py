@@ -1,10 +1,10 @@
 """Cell population model, signalling, closed-form steady state and Appendix B factors (docs/model.md §2-§6, §14)."""
 import numpy as np
 import pytest
-from taichi_bone.kernels import cells as kc
 
 from taichi_bone import cells, params
 from taichi_bone.errors import BadInput
+from taichi_bone.kernels import cells as kc
 
 PAPER = params.preset("paper")
 

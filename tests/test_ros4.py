@@ -2,12 +2,12 @@
 bounds, exact steady states (docs/model.md §11; Hairer & Wanner 1996, §IV.7)."""
 import numpy as np
 import pytest
-from taichi_bone.kernels import cells as K
-from taichi_bone.kernels import schemes as KS
 
 from taichi_bone import cells, integrators, params, reference
 from taichi_bone.errors import BadInput, UnstableStep
 from taichi_bone.integrators import CellIntegrator, advance_numpy
+from taichi_bone.kernels import cells as K
+from taichi_bone.kernels import schemes as KS
 
 PAPER = params.preset("paper")
 CONSISTENT = params.preset("consistent")

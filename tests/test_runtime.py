@@ -89,10 +89,9 @@ def test_kernel_classes_initialise_cpu_float64_for_the_user():
 
 def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
     """Simulation, BeamSolver (and so solve_beam), CellIntegrator and mu_taichi initialise Taichi for the user."""
-    from taichi_bone.kernels import stimulus as kst
-
     from taichi_bone import beam, cells, params, scenarios, section
     from taichi_bone.integrators import CellIntegrator
+    from taichi_bone.kernels import stimulus as kst
     from taichi_bone.simulation import Simulation
     calls = []
     real = runtime.ensure

@@ -1,10 +1,10 @@
 """Mechanical stimulus and coupling (docs/model.md §9): NumPy formulas and their Taichi twins."""
 import numpy as np
 import pytest
-from taichi_bone.kernels import stimulus as kst
 
 from taichi_bone import stimulus
 from taichi_bone.errors import BadInput
+from taichi_bone.kernels import stimulus as kst
 
 
 def test_mu_formula():
