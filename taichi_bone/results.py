@@ -1,7 +1,8 @@
 """Results on disk: a NetCDF4 file written as each mechanics interval finishes, and a light reader.
 
 The staggered scheme of the paper (§2.4, Fig. 2; docs/model.md §11) produces one snapshot per mechanics
-interval. :class:`ResultWriter` appends it to the file and flushes it to disk at once, so an interrupted run
+interval. :class:`ResultWriter` appends it to the file and flushes it at once (to the disk at least every
+:data:`FSYNC_EVERY_S`), so an interrupted run
 keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
 the per-member series (bone area, loads, PTH, ...) grows next to the file at the same time.
 
@@ -41,6 +42,7 @@ import json
 import math
 import os
 import shutil
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -85,10 +87,15 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+#: an appended interval reaches the operating system at once (a killed process loses nothing) and the disk at least
+#: this often and at close (a power cut loses at most this much work); waiting for the disk at every interval cost
+#: 8 % of the 0.1 mm run (docs/benchmarks.md)
+FSYNC_EVERY_S = 10.0
+
+
 def _sync(ds, path: Path) -> None:
-    """Flush the dataset to the operating system and the disk (the one place that does; tests make it fail)."""
+    """Flush the dataset to the operating system (the one place that does; tests make it fail)."""
     ds.sync()
-    _fsync(path)
 
 
 def _room_for(folder: Path, nbytes: int) -> tuple[bool, int]:
@@ -116,7 +123,7 @@ def _json_default(o):
 
 
 class ResultWriter:
-    """Append one snapshot per mechanics interval to a NetCDF4 file (and its series CSV), syncing each time.
+    """Append one snapshot per mechanics interval to a NetCDF4 file (and its series CSV), flushing each time.
 
     Args:
         path: the ``.nc`` file to create (overwritten if present; use :meth:`resume` to continue one).
@@ -135,6 +142,7 @@ class ResultWriter:
                  extra_series: Mapping[str, tuple[str, str]] | None = None, write_csv: bool = True,
                  _open: netCDF4.Dataset | None = None):
         self.path = Path(path)
+        self._disk_synced = time.monotonic()
         self.section = section
         self._inside = np.flatnonzero(section.mask)   # once: Section.mask is a property over the whole grid
         self.csv_path = csv_path_for(self.path) if write_csv else None
@@ -282,7 +290,7 @@ class ResultWriter:
 
     def append(self, time_day: float, fields: Mapping[str, Any] | None = None,
                series: Mapping[str, Any] | None = None) -> int:
-        """Write one snapshot and flush it to disk.
+        """Write one snapshot and flush it to the operating system (to the disk every :data:`FSYNC_EVERY_S`).
 
         Args:
             time_day: simulated time of the snapshot (day), strictly after the previous one.
@@ -340,8 +348,8 @@ class ResultWriter:
                     for m in range(self.n_members):
                         w.writerow(self._csv_row(t, m, {s: (vals[s][m] if s in vals else np.nan)
                                                         for s in self.series}))
-                    f.flush()
-                    os.fsync(f.fileno())
+            if time.monotonic() - self._disk_synced >= FSYNC_EVERY_S:
+                self._to_disk()
         except (OSError, RuntimeError) as e:  # netCDF4 reports HDF5 write failures as RuntimeError
             if isinstance(e, RuntimeError) and shutil.disk_usage(self.path.parent).free < need:
                 e = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -423,14 +431,22 @@ class ResultWriter:
             raise BadInput(f"cannot resume: {str(p)!r} is not a taichi-bone result file")
         return cls(p, _section_from(ds), write_csv=write_csv, _open=ds)
 
+    def _to_disk(self) -> None:
+        """Wait until the file and its series CSV are on the disk (:data:`FSYNC_EVERY_S`)."""
+        _fsync(self.path)
+        if self.csv_path is not None and self.csv_path.exists():
+            _fsync(self.csv_path)
+        self._disk_synced = time.monotonic()
+
     def close(self) -> None:
-        """Close the file (everything appended is already on disk)."""
+        """Close the file and wait until it is on the disk."""
         ds, self._ds = self._ds, None
         if ds is not None and ds.isopen():
             try:
                 ds.close()
-            except RuntimeError as e:
-                raise write_error(self.path, OSError(errno.EIO, str(e))) from None
+                self._to_disk()
+            except (RuntimeError, OSError) as e:
+                raise write_error(self.path, e if isinstance(e, OSError) else OSError(errno.EIO, str(e))) from None
 
     def __enter__(self) -> ResultWriter:
         return self
