@@ -309,12 +309,3 @@ def jacobian_kernel(state: ti.types.ndarray(dtype=ti.f64, ndim=2), mu: ti.types.
         J = jacobian(y, c, q_oc, q_ob)
         for r, s in ti.static(ti.ndrange(5, 5)):
             J_out[i, r, s] = J[r, s]
-
-
-# The scheme kernels moved to :mod:`taichi_bone.kernels.schemes`; these names stay importable from here until the
-# benchmark code uses the new module.
-def __getattr__(name):
-    if name in ("advance", "advance_adaptive", "rve_loop", "SCHEME_CODES"):
-        from taichi_bone.kernels import schemes
-        return getattr(schemes, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -87,12 +87,13 @@ def resolve_section(cfg, scan=None):
     if isinstance(scan, Section):
         return scan
     name = str(scan) if scan is not None else cfg.run.scan
-    if name in ("young", "elderly"):
+    if name in scan_mod.PRESETS:
         return scan_mod.bundled_section(name, spacing_mm=cfg.run.spacing_mm)
     return scan_mod.load_section(name, spacing_mm=cfg.run.spacing_mm)
 
 
-def _fbm_cap(cfg) -> float | None:
+def fbm_cap_of(cfg) -> float | None:
+    """The cap on the initial fbm of a configuration (``None``: no cap, ``run.fbm_cap = 1``)."""
     return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
 
 
@@ -170,6 +171,9 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
         overwrite: replace the result in ``out``; without it (or ``resume``) a folder holding a result is refused.
         run_options: other ``[run]`` keys (e.g. ``preset="consistent"``).
 
+    Taichi runs on the backend already started (:func:`taichi_bone.init`), else on the configuration's
+    ``run.arch`` and ``run.precision``; the result records what ran.
+
     Returns:
         A :class:`RunResult`.
     """
@@ -177,6 +181,8 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
 
     from . import runtime
     from .case import run_case
+    if isinstance(scenario, (str, Path)) and str(scenario).endswith(".toml") and config is None:
+        config, scenario = scenario, None   # a case file given as the scenario, as on the command line
     cfg = configure(config, set, duration_years=years, spacing_mm=spacing_mm, fbm_cap=fbm_cap, **run_options)
     info = runtime.ensure(cfg.run.arch, cfg.run.precision)
     scen = resolve_scenario(cfg, scenario)
@@ -188,7 +194,7 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
 
     def _run(folder: Path) -> RunResult:
         summary = run_case(section, members if len(members) > 1 else members[0], scen, folder, labels=labels,
-                           fbm_cap=_fbm_cap(cfg), progress=progress, dumps=pictures, config_toml=saved,
+                           fbm_cap=fbm_cap_of(cfg), progress=progress, dumps=pictures, config_toml=saved,
                            runtime_info=info.to_dict(), resume=resume, overwrite=overwrite)
         with xr.open_dataset(folder / "result.nc") as ds:
             # the model-frame coordinates as the dimensions' indexes, so that plots and .sel work in mm and days
@@ -228,10 +234,10 @@ def calibrate(what: str = "pth", *, config=None, set=None, params: ModelParams |
     base = params if params is not None else cfg.params
     kw = {k: v for k, v in (("target_loss", target), ("window_days", window_days)) if v is not None}
     if what == "pth":
-        r = calibration.calibrate_pth(section, base, method=method, fbm_cap=_fbm_cap(cfg), **kw)
+        r = calibration.calibrate_pth(section, base, method=method, fbm_cap=fbm_cap_of(cfg), **kw)
     else:
         r = calibration.calibrate_kappa(section, base, kind=what.split("-", 1)[1], method=method,
-                                        fbm_cap=_fbm_cap(cfg), **kw)
+                                        fbm_cap=fbm_cap_of(cfg), **kw)
     sec, key = CALIBRATIONS[what]
     r.params = base.with_values(**{sec: {key: r.fitted}})
     return r
@@ -290,8 +296,12 @@ def run_study(file, out, *, set=None, scheduler: str | None = None, workers: int
     if path is None:
         raise BadInput(f"no study file {str(file)!r}; give a study .toml file or a bundled study name "
                        "('osteoporosis-gsa', 'cohort')")
+    from . import runtime
     spec = load_study(path, sets=_set_strings(set))
-    summary = run_loaded(spec, out, scheduler=scheduler, workers=workers,
+    # the tasks run where the caller's runtime runs (tb.init), else where the study file says
+    rt = runtime.current() if runtime.is_initialised() else None
+    arch, precision = (rt.arch, rt.precision) if rt is not None else (spec.base.run.arch, spec.base.run.precision)
+    summary = run_loaded(spec, out, arch=arch, precision=precision, scheduler=scheduler, workers=workers,
                          threads_per_worker=threads_per_worker, chunk=chunk, resume=resume, overwrite=overwrite,
                          progress=progress)
     out = Path(out)

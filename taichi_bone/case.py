@@ -169,7 +169,7 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
                            "psi0_tissue_GPa": section.scatter(sim.psi0[0]["tissue"])})
     dump_dir = out / "fields"
     dumper = None
-    if dumps:
+    if dumps and not resume:   # a resumed run draws its pictures from the whole file at the end (below)
         from . import fielddump
         # mu (what the cells feel) equals mu_micro or mu_tissue of the selected stimulus: picture the two kinds
         dumper = fielddump.SnapshotDumper(dump_dir, section, fbm0=sim.fbm0,
@@ -193,6 +193,9 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
             bar.close()
     wall = time.perf_counter() - t0
     gif = dumper.finish() if dumper is not None else None
+    if dumps and resume:   # every interval's picture, limits over the whole run, none overwritten by a partial set
+        from . import fielddump
+        gif = next((p for p in fielddump.dump_result(nc_path, dump_dir) if str(p).endswith(".gif")), None)
     return _write_summary(out, sim, scenario, results.open_result(nc_path), section, rec, wall, gif,
                           resumed_from_day=start_day if resume else None)
 

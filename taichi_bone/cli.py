@@ -54,26 +54,20 @@ def _flag_sets(args) -> list[str]:
 
 
 def _section_from(cfg):
-    """The section to simulate: run.scan (an image or fbm grid) or a bundled synthetic scan."""
-    from . import scan
-    if cfg.run.scan in ("young", "elderly"):
-        return scan.bundled_section(cfg.run.scan, spacing_mm=cfg.run.spacing_mm)
-    return scan.load_section(cfg.run.scan, spacing_mm=cfg.run.spacing_mm)
+    """The section to simulate (run.scan), as the Python API resolves it."""
+    from .api import resolve_section
+    return resolve_section(cfg)
 
 
 def _scenario(cfg):
-    """run.scenario (a built-in name or a TOML file), or the [scenario] table when the case file has one."""
-    from . import scenarios
-    if cfg.scenario:
-        return scenarios.Scenario.from_dict(cfg.scenario)
-    scen = scenarios.load_scenario(cfg.run.scenario)
-    if scen.name in ("baseline", "osteoporosis"):
-        scen = scen.with_duration(cfg.run.duration_years * 365.0)
-    return scen
+    """The case's scenario ([scenario] table or run.scenario), as the Python API resolves it."""
+    from .api import resolve_scenario
+    return resolve_scenario(cfg)
 
 
 def _cap(cfg):
-    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
+    from .api import fbm_cap_of
+    return fbm_cap_of(cfg)
 
 
 def _write_json(path: Path, obj) -> Path:
@@ -86,14 +80,19 @@ def _write_json(path: Path, obj) -> Path:
 def cmd_run(args):
     import dataclasses
 
+    from . import scenarios
     from .case import preset_banner, run_case
-    if args.scenario and args.scenario.endswith(".toml"):   # a scenario file is a case file's [scenario] table
-        args.config, args.scenario = args.config or args.scenario, None
+    scenario_file = None
+    if args.scenario and args.scenario.endswith(".toml"):
+        if args.config:   # the case from --config, the scenario from the file's [scenario] table
+            scenario_file, args.scenario = args.scenario, None
+        else:             # a case file given as the scenario: the whole file is the case
+            args.config, args.scenario = args.scenario, None
     cfg = _resolve(args, _flag_sets(args))
     if args.scenario is not None and cfg.scenario:
         cfg = dataclasses.replace(cfg, scenario={})   # a scenario named on the command line wins over the table
     rt = _init(args, cfg)
-    scen = _scenario(cfg)
+    scen = scenarios.load_scenario(scenario_file) if scenario_file else _scenario(cfg)
     section = _section_from(cfg)
     out = Path(args.out) if args.out else Path(cfg.run.out) / scen.name
     # what is saved with the result reruns it: the resolved parameters plus the explicit scenario table
@@ -134,14 +133,24 @@ def _setup(args):
     return cfg, _section_from(cfg)
 
 
+CALIBRATIONS = ("pth", "kappa-micro", "kappa-tissue", "lambda")
+
+
 def cmd_calibrate(args):
+    from . import outdir
+    with outdir.claim(Path(args.out), marker="calibrated.toml", overwrite=args.overwrite, what="calibration",
+                      clear=[f"calibration_{w}.json" for w in CALIBRATIONS]):
+        return _calibrate(args)
+
+
+def _calibrate(args):
     import dataclasses
 
     from . import calibration
     cfg, section = _setup(args)
     out = Path(args.out)
     params = cfg.params   # fitted values feed forward: the lambda study uses the fitted kappa
-    which = ["pth", "kappa-micro", "kappa-tissue", "lambda"] if args.what == "all" else [args.what]
+    which = list(CALIBRATIONS) if args.what == "all" else [args.what]
     for w in which:
         if w == "pth":
             r = calibration.calibrate_pth(section, params, target_loss=args.target or 0.01,
@@ -197,7 +206,6 @@ def cmd_run_study_file(args, path: Path):
 
 
 def cmd_study(args):
-    from . import studies
     if args.which not in ("dt-mech", "stimulus"):
         from .study import study_file
         path = study_file(args.which)
@@ -210,8 +218,19 @@ def cmd_study(args):
         if getattr(args, flag) is not None:
             from .errors import BadInput
             raise BadInput(f"--{flag.replace('_', '-')} applies to study files, not to the {args.which} study")
-    cfg, section = _setup(args)
+    if args.resume:
+        from .errors import BadInput
+        raise BadInput(f"the {args.which} study runs whole and cannot be resumed; rerun it with --overwrite")
+    from . import outdir
     out = Path(args.out or "results/study")
+    marker = "study_dt_mech.json" if args.which == "dt-mech" else "study_stimulus.json"
+    with outdir.claim(out, marker=marker, overwrite=args.overwrite, what=f"{args.which} study"):
+        return _paper_study(args, out)
+
+
+def _paper_study(args, out: Path):
+    from . import studies
+    cfg, section = _setup(args)
     from .case import progress_bar
     years = args.years or 40.0
     bar, update = progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
@@ -442,8 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %%/yr loss), kappa (1.8 %% in 6 months of disuse) "
                                         "or run the lambda study; writes calibration_*.json.", (common, cfgp))
-    p.add_argument("what", choices=["pth", "kappa-micro", "kappa-tissue", "lambda", "all"])
+    p.add_argument("what", choices=[*CALIBRATIONS, "all"])
     p.add_argument("--out", default="results/calibration")
+    p.add_argument("--overwrite", action="store_true", help="replace the calibration already in --out")
     p.add_argument("--target", type=float, default=None, help="target loss as a fraction (0.01 = 1 %%)")
     p.add_argument("--window-days", type=float, default=None, help="calibration window (days)")
     p.add_argument("--method", choices=["auto", "batched", "sequential"], default="auto",

@@ -30,7 +30,7 @@ and the checksums let a reader tell a file cut short by a crash (:class:`Damaged
 file losslessly.
 
 This module depends only on NumPy, netCDF4, :mod:`taichi_bone.section` and :mod:`taichi_bone.outdir` (the
-bottom layer of STYLE.md).
+bottom layer of the layering in docs/CONTRIBUTING.md).
 """
 from __future__ import annotations
 

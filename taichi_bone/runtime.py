@@ -1,7 +1,8 @@
 """Taichi initialisation: the one place that calls ``ti.init``.
 
-Entry points (the CLI, scripts, ``tests/conftest.py``) call :func:`init` once per process. The
-library itself never initialises Taichi, and nothing happens at import. After ``ti.reset()`` or a
+Entry points (the CLI, scripts, ``tests/conftest.py``) call :func:`init` once per process. Nothing happens at
+import; the classes that launch kernels call :func:`ensure` (CPU float64 when no entry point chose), so Taichi
+never runs at its own float32 default. After ``ti.reset()`` or a
 second ``ti.init()`` old kernels crash Python (docs/taichi.md), so :func:`init` refuses to
 re-initialise with different settings and is a no-op with the same ones.
 """

@@ -125,10 +125,14 @@ class Scenario:
             hint = f"; did you mean {near[0]!r}?" if near else f"; valid keys: {sorted(known)}"
             raise BadInput(f"unknown scenario key {bad!r}{hint}")
         d = dict(d)
-        for k in ("PTH_pM", "load_factor"):
-            if k in d:
-                d[k] = tuple(tuple(p) for p in d[k])
-        return cls(**d)
+        try:
+            for k in ("PTH_pM", "load_factor"):
+                if k in d:
+                    d[k] = tuple(tuple(p) for p in d[k])
+            return cls(**d)
+        except (TypeError, ValueError) as exc:   # e.g. duration_days = "abc", or a schedule that is not pairs
+            raise BadInput(f"invalid scenario ({exc}); give duration_days as a number of days and PTH_pM / "
+                           "load_factor as lists of [t_start_day, value] pairs") from None
 
     def with_duration(self, duration_days: float) -> Scenario:
         d = self.to_dict()

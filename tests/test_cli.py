@@ -49,3 +49,33 @@ def test_scripts_run_help(script):
                        timeout=120)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout
+
+
+def test_scenario_file_beside_a_case_file_is_the_scenario_that_runs(tmp_path):
+    import json
+    scen = tmp_path / "short.toml"
+    scen.write_text('[scenario]\nname = "short"\nduration_days = 200\nload_factor = [[0, 1.0], [100, 0.5]]\n')
+    case = tmp_path / "case.toml"
+    case.write_text('[run]\nspacing_mm = 1.6\n[stimulus]\nkind = "tissue"\n')
+    out = tmp_path / "out"
+    assert cli.main(["run", str(scen), "--config", str(case), "--no-dumps", "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == "short" and summary["duration_days"] == 200 and summary["stimulus"] == ["tissue"]
+
+
+def test_commands_that_write_results_refuse_to_replace_them(tmp_path, capsys):
+    (tmp_path / "cal").mkdir()
+    (tmp_path / "cal" / "calibrated.toml").write_text("")
+    assert cli.main(["calibrate", "pth", "--out", str(tmp_path / "cal"), "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    (tmp_path / "st").mkdir()
+    (tmp_path / "st" / "study_dt_mech.json").write_text("{}")
+    assert cli.main(["study", "dt-mech", "--out", str(tmp_path / "st"), "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_a_scenario_value_of_the_wrong_type_is_bad_input(tmp_path):
+    from taichi_bone import scenarios
+    from taichi_bone.errors import BadInput
+    with pytest.raises(BadInput, match="duration_days"):
+        scenarios.Scenario.from_dict({"name": "x", "duration_days": "abc"})

@@ -74,9 +74,7 @@ def write_csv(path, rows: list[dict]) -> Path:
 
 def figure(path, design: Design, rows: list[dict], outputs: list[str] | None = None, title: str = "") -> Path | None:
     """The figure of ``rows``: S1/ST tornado (Saltelli) or sigma vs mu* (Morris), one panel per output."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: a notebook's backend is left as it is
     good = [r for r in rows if r.get("parameter")]
     names = outputs or list(dict.fromkeys(r["output"] for r in good))
     names = [n for n in names if any(r["output"] == n for r in good)]
@@ -84,8 +82,8 @@ def figure(path, design: Design, rows: list[dict], outputs: list[str] | None = N
         return None
     ncol = min(3, len(names))
     nrow = -(-len(names) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 0.35 * len(design.names) * nrow + 1.2 * nrow),
-                             squeeze=False)
+    fig = Figure(figsize=(4.6 * ncol, 0.35 * len(design.names) * nrow + 1.2 * nrow))
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     for ax, out in zip(axes.flat, names):
         rs = [r for r in good if r["output"] == out]
         if "ST" in rs[0]:
@@ -111,7 +109,6 @@ def figure(path, design: Design, rows: list[dict], outputs: list[str] | None = N
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
-    plt.close(fig)
     return Path(path)
 
 
