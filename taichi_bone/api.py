@@ -15,7 +15,6 @@ called first with other settings; it is never left at Taichi's own float32 defau
 from __future__ import annotations
 
 import dataclasses
-import json
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -41,7 +40,8 @@ def _set_strings(values: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
     if values is None:
         return []
     if isinstance(values, Mapping):
-        return [f"{k}={json.dumps(v) if isinstance(v, (str, bool)) else v}" for k, v in values.items()]
+        from .config import format_set
+        return [format_set(k, v) for k, v in values.items()]
     if isinstance(values, str):
         return [values]
     return [str(v) for v in values]

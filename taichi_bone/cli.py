@@ -40,13 +40,17 @@ def _resolve(args, extra_sets=()):
     return config.resolve(file=getattr(args, "config", None), sets=sets)
 
 
-def _flag_sets(args) -> list[str]:
+#: the dedicated flags of a case and the configuration keys they set
+CASE_FLAGS = (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
+              ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap"))
+
+
+def _flag_sets(args, flags=(*CASE_FLAGS, ("scenario", "run.scenario"), ("out", "run.out"),
+                            ("resume", "run.resume"))) -> list[str]:
     """The dedicated flags given as ``--set`` strings (written as TOML values, so booleans stay booleans)."""
     from .config import format_set
     sets = []
-    for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
-                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap"),
-                      ("scenario", "run.scenario"), ("out", "run.out"), ("resume", "run.resume")):
+    for flag, key in flags:
         v = getattr(args, flag, None)
         if v is not None and v is not False:
             sets.append(format_set(key, v))
@@ -146,23 +150,16 @@ def cmd_calibrate(args):
 def _calibrate(args):
     import dataclasses
 
-    from . import calibration
+    from . import api, calibration
     cfg, section = _setup(args)
     out = Path(args.out)
     params = cfg.params   # fitted values feed forward: the lambda study uses the fitted kappa
     which = list(CALIBRATIONS) if args.what == "all" else [args.what]
     for w in which:
-        if w == "pth":
-            r = calibration.calibrate_pth(section, params, target_loss=args.target or 0.01,
-                                          window_days=args.window_days or 365.0, method=args.method,
-                                          fbm_cap=_cap(cfg))
-            params = params.with_values(hormones={"PTH_osteoporosis_pM": r.fitted})
-        elif w.startswith("kappa"):
-            kind = w.split("-", 1)[1]
-            r = calibration.calibrate_kappa(section, params, kind=kind, target_loss=args.target or 0.018,
-                                            window_days=args.window_days or 182.5, method=args.method,
-                                            fbm_cap=_cap(cfg))
-            params = params.with_values(stimulus={f"kappa_{kind}_pM_per_day": r.fitted})
+        if w in api.CALIBRATIONS:
+            r = api.calibrate(w, params=params, scan=section, target=args.target, window_days=args.window_days,
+                              method=args.method, fbm_cap=_cap(cfg))
+            params = r.params
         else:
             r = calibration.lambda_study(section, params, fbm_cap=_cap(cfg))
         d = r.to_dict() if hasattr(r, "to_dict") else r
@@ -183,13 +180,7 @@ def _calibrate(args):
 def cmd_run_study_file(args, path: Path):
     """``taichi-bone study FILE.toml``: a study of many runs on Dask (docs/studies.md)."""
     from . import study
-    sets = list(args.set or [])
-    for flag, key in (("preset", "run.preset"), ("stimulus", "stimulus.kind"), ("scan", "run.scan"),
-                      ("spacing_mm", "run.spacing_mm"), ("years", "run.duration_years"), ("fbm_cap", "run.fbm_cap")):
-        v = getattr(args, flag, None)
-        if v is not None:
-            sets.append(f"{key}={json.dumps(v) if isinstance(v, str) else v}")
-    spec = study.load_study(path, sets=sets)
+    spec = study.load_study(path, sets=list(args.set or []) + _flag_sets(args, CASE_FLAGS))
     out = Path(args.out) if args.out else Path("results") / "study" / spec.name
     n = len(spec.runs)
     _say(args, f"study {spec.name}: {n} runs ({spec.design.method}, {len(spec.design.factors)} parameters, "

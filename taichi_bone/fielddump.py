@@ -24,6 +24,7 @@ import numpy as np
 
 from .errors import BadInput
 from .section import Section
+from .units import DAYS_PER_YEAR
 
 __all__ = [
     "DEFAULT_FIELDS",
@@ -33,7 +34,6 @@ __all__ = [
     "mechanics_maps",
 ]
 
-DAYS_PER_YEAR = 365.0  # docs/model.md §1 (units.DAYS_PER_YEAR; repeated to keep this layer free of model imports)
 
 #: Fields pictured per interval: fbm, its change, μ (micro and tissue where stored), turnover.
 DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", "mu_micro", "mu_tissue", "chi_per_day")

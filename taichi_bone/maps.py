@@ -81,9 +81,6 @@ STYLES: dict[str, MapStyle] = {
     "OBa_pM": MapStyle("active osteoblasts OBa (pM)", "Greens", 0.0, None),
 }
 
-#: Fields pictured per interval: fbm, its change, μ (micro and tissue where stored), turnover.
-DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", "mu_micro", "mu_tissue", "chi_per_day")
-
 FIGSIZE = (5.6, 4.6)
 DPI = 100
 

@@ -28,6 +28,7 @@ import numpy as np
 from .errors import BadInput
 from .maps import draw_map, limits_from_data, new_figure, nice_limit, save_figure
 from .section import Section
+from .units import DAYS_PER_YEAR
 
 __all__ = [
     "Profile",
@@ -45,7 +46,6 @@ __all__ = [
     "write_index",
 ]
 
-DAYS_PER_YEAR = 365.0  # docs/model.md §1
 
 LABELS = {"fbm": "f_bm (-)", "mu": "μ (-)", "mu_micro": "μ, micro SED (-)", "mu_tissue": "μ, tissue SED (-)",
           "chi_per_day": "turnover χ_BV (1/day)", "fbm_change": "Δf_bm (-)"}

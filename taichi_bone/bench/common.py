@@ -17,8 +17,6 @@ import numpy as np
 
 from .. import runtime
 
-DAYS_PER_YEAR = 365.0
-
 
 def median(xs) -> float:
     """Median of a sequence of numbers, as a float."""

@@ -25,7 +25,7 @@ import numpy as np
 from .. import config
 from ..errors import BadInput
 from ..params import ModelParams
-from ..scenarios import Scenario, load_scenario
+from ..scenarios import Scenario
 from ..section import Section
 from .design import Design, parse_design
 from .outputs import check_outputs
@@ -174,14 +174,13 @@ def _scenario_entry(item, base: config.ResolvedConfig, where: str) -> Scenario:
             raise BadInput(f"{where}: {exc}") from None
     if not isinstance(item, str):
         raise BadInput(f"{where} must be a scenario name, a scenario file or a table, got {item!r}")
-    scen = load_scenario(item)
-    if scen.name in ("baseline", "osteoporosis"):   # their length is the base case's run.duration_years
-        scen = scen.with_duration(base.run.duration_years * 365.0)
-    return scen
+    from ..api import resolve_scenario  # baseline and osteoporosis last the base case's run.duration_years
+    return resolve_scenario(base, item)
 
 
 def _base_scenario(base: config.ResolvedConfig) -> Scenario:
-    return Scenario.from_dict(base.scenario) if base.scenario else _scenario_entry(base.run.scenario, base, "run")
+    from ..api import resolve_scenario
+    return resolve_scenario(base)
 
 
 def _check_factor_ranges(design: Design, base_text: str, sets) -> None:

@@ -15,7 +15,8 @@ from ... import params as P
 from ... import reference
 from ...integrators import CellIntegrator, advance_numpy, substeps_for
 from ...scan import bundled_section
-from ..common import DAYS_PER_YEAR, Context, median, sync
+from ...units import DAYS_PER_YEAR
+from ..common import Context, median, sync
 from ..registry import benchmark_group
 
 _REF_RTOL = 1e-10           # the tight Radau reference of taichi_bone.reference

@@ -6,7 +6,8 @@ import time
 
 import numpy as np
 
-from ..common import DAYS_PER_YEAR, Context, osteoporosis_run
+from ...units import DAYS_PER_YEAR
+from ..common import Context, osteoporosis_run
 from ..registry import benchmark_group
 
 
