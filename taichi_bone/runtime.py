@@ -129,6 +129,45 @@ def _pin_policy(threads: int | None, pin: bool) -> int:
     return n if pin and n <= n_cpu else 0
 
 
+#: Taichi's own wording of a source position, kept when :func:`_lighten_front_end` replaces it (for the tests)
+_taichi_source_position = None
+
+
+def _source_position(ctx, node) -> str:
+    """Where an AST node is, as Taichi 1.7 words it for its messages (file, line, function, the source lines with
+    carets under the node), but without wrapping the lines at 80 columns."""
+    msg = f'File "{ctx.file}", line {node.lineno + ctx.lineno_offset}, in {ctx.func.func.__name__}:\n'
+    col, end_col = ctx.indent + node.col_offset, ctx.indent + node.end_col_offset
+    if node.lineno == node.end_lineno:
+        return msg + f"{ctx.src[node.lineno - 1]}\n{' ' * col}{'^' * (end_col - col)}\n"
+    last_line = node.end_lineno
+    if type(node).__name__ in ("For", "While", "FunctionDef", "If"):    # a compound statement: its header only
+        last_line = max(node.body[0].lineno - 1, node.lineno)
+    for i in range(node.lineno - 1, last_line):
+        line = ctx.src[i]
+        text = line.strip()
+        first = len(line) - len(line.lstrip())
+        if i == node.lineno - 1:
+            hint = " " * col + "^" * (first + len(text) - col)
+        elif i == node.end_lineno - 1:
+            hint = " " * first + "^" * (end_col - first)
+        else:
+            hint = " " * first + "^" * len(text)
+        msg += f"{line}\n{hint}\n"
+    return msg
+
+
+def _lighten_front_end(ti) -> None:
+    """Taichi 1.7's front end words the source position of every AST node it builds, for the messages of errors
+    that almost never come, with ``textwrap``: more than half of its time (docs/benchmarks.md). Word them the
+    same way without the wrapping. Kept for Taichi 1.7 only (another version keeps its own)."""
+    from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    global _taichi_source_position
+    if tuple(ti.__version__[:2]) == (1, 7) and ASTTransformerContext.get_pos_info is not _source_position:
+        _taichi_source_position = ASTTransformerContext.get_pos_info
+        ASTTransformerContext.get_pos_info = _source_position
+
+
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, debug: bool = False,
          offline_cache: bool = True, pin_threads: bool = False) -> RuntimeInfo:
     """Initialise Taichi once for this process.
@@ -185,6 +224,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
                 actual = "cpu"
         else:
             ti.init(arch=ti.cpu, **kwargs)
+    if not debug:           # debug kernels keep Taichi's own wording in their bounds-check messages
+        _lighten_front_end(ti)
     ver = ti.__version__
     cpu_threads = int(ti.lang.impl.current_cfg().cpu_max_num_threads) if actual == "cpu" else 1
     pinned = pin_cpu_workers(_pin_policy(threads, pin_threads)) if actual == "cpu" else ()

@@ -71,6 +71,15 @@ class Section:
         return Section(fbm=fbm, spacing_mm=self.spacing_mm, y0_mm=self.y0_mm, z0_mm=self.z0_mm, meta=dict(self.meta))
 
 
+def _seen_from_edge(outside: np.ndarray) -> np.ndarray:
+    """The outside nodes joined to the grid's edge by a straight run of outside nodes along their row or column
+    (all of them for most sections, which spares SciPy's import and labelling)."""
+    def leading(m):
+        return np.logical_and.accumulate(m, axis=1)
+    return (leading(outside) | leading(outside[:, ::-1])[:, ::-1]
+            | leading(outside.T).T | leading(outside.T[:, ::-1])[:, ::-1].T)
+
+
 def validate_fbm_grid(fbm, spacing_mm: float) -> None:
     """Raise :class:`BadInput` with a clear message unless ``fbm`` is a valid section grid."""
     a = np.asarray(fbm)
@@ -87,7 +96,7 @@ def validate_fbm_grid(fbm, spacing_mm: float) -> None:
     if not inside.any():
         raise BadInput("the fbm grid has no node inside the section (all NaN); check the input or the mask")
     outside = ~inside
-    if outside.any():
+    if not _seen_from_edge(outside)[outside].all():    # only then can a NaN node be enclosed: label them
         from scipy import ndimage
         labels, n = ndimage.label(outside)
         border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))

@@ -108,3 +108,46 @@ def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
         n = len(calls)
         make()
         assert len(calls) > n
+
+
+def test_front_end_words_source_positions_as_taichi_does():
+    """The lighter front end (runtime._lighten_front_end) words every position of a kernel's AST as Taichi 1.7 does
+    wherever the lines fit in 80 columns, and a compile error still names the file, line and code with carets."""
+    import taichi as ti
+    from taichi.lang.ast import ast_transformer_utils as U
+    if runtime.current().debug or runtime._taichi_source_position is None:
+        pytest.skip("debug kernels (or another Taichi) keep Taichi's own wording")
+    assert U.ASTTransformerContext.get_pos_info is runtime._source_position
+    checked = []
+
+    def both(ctx, node):
+        ours = runtime._source_position(ctx, node)
+        if max(len(line) for line in ctx.src[node.lineno - 1:node.end_lineno]) <= 80:
+            assert ours == runtime._taichi_source_position(ctx, node)
+            checked.append(node)
+        return ours
+
+    @ti.kernel
+    def scaled(x: ti.types.ndarray(dtype=ti.f64, ndim=1), k: ti.f64) -> ti.f64:
+        total = 0.0
+        for i in range(x.shape[0]):
+            if x[i] > 0.0:
+                total += k * (x[i]
+                              + 1.0)
+        return total
+
+    @ti.kernel
+    def broken() -> ti.f64:
+        return undefined_name * 2.0  # noqa: F821
+
+    U.ASTTransformerContext.get_pos_info = both
+    try:
+        assert scaled(np.array([1.0, -1.0, 2.0]), 2.0) == pytest.approx(10.0)
+    finally:
+        U.ASTTransformerContext.get_pos_info = runtime._source_position
+    assert len(checked) > 20
+    with pytest.raises(Exception) as err:
+        broken()
+    line = inspect.getsourcelines(broken.__wrapped__)[1] + 2
+    msg = str(err.value)
+    assert f'test_runtime.py", line {line}, in broken' in msg and "undefined_name * 2.0" in msg and "^" in msg

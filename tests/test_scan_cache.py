@@ -1,11 +1,16 @@
 """The on-disk cache of prepared sections (docs/scans.md §7.5): hits, keys, damaged entries, atomic writes."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from taichi_bone import cli
+from taichi_bone.errors import BadInput
 from taichi_bone.scan import cache
-from taichi_bone.scan.pipeline import load_section, prepare
+from taichi_bone.scan.pipeline import prepare
 from taichi_bone.scan.pngio import write_png_1bit
+from taichi_bone.scan.sections import bundled_section, load_section
 
 
 @pytest.fixture()
@@ -82,3 +87,38 @@ def test_generated_ct_through_the_command_line(tmp_path, capsys):
     assert "density" in out and "largest of 2 bones" in out and "marrow" in out
     sec = load_section(tmp_path / "out")
     assert sec.meta["fbm_method"] == "density" and sec.mask.sum() > 800
+
+
+def _ring(n=15, hole=False, notch=False):
+    """A ring section on an n x n grid, NaN outside; a NaN hole inside it, or a bent notch open to the outside."""
+    i, j = np.mgrid[0:n, 0:n] - (n - 1) / 2
+    r = np.hypot(i, j)
+    fbm = np.where(r <= 6.5, 0.8, np.nan)
+    if hole:
+        fbm[7, 7] = np.nan
+    if notch:          # a channel that turns a corner: no straight row or column run reaches its end
+        fbm[7, 0:10] = np.nan
+        fbm[8:10, 9] = np.nan
+    return fbm
+
+
+def test_nan_enclosed_by_the_section_is_refused_and_an_open_notch_accepted(monkeypatch):
+    from taichi_bone import section as S
+    with pytest.raises(BadInput, match="enclosed by the section"):
+        S.validate_fbm_grid(_ring(hole=True), 0.8)
+    S.validate_fbm_grid(_ring(notch=True), 0.8)          # connected to the edge: labelled, and accepted
+    assert not S._seen_from_edge(~np.isfinite(_ring(notch=True)))[9, 9]
+    S.validate_fbm_grid(_ring(), 0.8)
+    monkeypatch.setitem(sys.modules, "scipy", None)      # a plain ring needs no labelling, so no SciPy
+    S.validate_fbm_grid(_ring(), 0.8)
+
+
+def test_a_run_on_a_cached_section_imports_no_image_processing(tmp_path):
+    """The bundled section comes from the cache without SciPy's ndimage or the scan readers (start-up time)."""
+    bundled_section("young", spacing_mm=1.6)                # prepared into the (test) cache
+    code = ("import sys, taichi_bone.case; from taichi_bone import scan; scan.bundled_section('young', 1.6); "
+            "print(sorted(m for m in sys.modules if m.startswith(('scipy.ndimage', 'taichi_bone.scan.'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=tmp_path).stdout
+    assert "scipy.ndimage" not in out and "taichi_bone.scan.pipeline" not in out and "readers" not in out
+    assert "taichi_bone.scan.sections" in out

@@ -8,7 +8,8 @@ from taichi_bone.errors import BadInput
 from taichi_bone.scan import ct
 from taichi_bone.scan.density import References
 from taichi_bone.scan.measure import grid_difference
-from taichi_bone.scan.pipeline import bundled_section, prepare
+from taichi_bone.scan.pipeline import prepare
+from taichi_bone.scan.sections import bundled_section
 
 
 @pytest.fixture(scope="module")

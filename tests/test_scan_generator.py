@@ -7,8 +7,9 @@ import pytest
 from taichi_bone.errors import BadInput
 from taichi_bone.scan import generator as gen
 from taichi_bone.scan import measure
-from taichi_bone.scan.pipeline import bundled_scan_path, bundled_sidecar, prepare
+from taichi_bone.scan.pipeline import prepare
 from taichi_bone.scan.presets import GENERATOR_VERSION, scan_preset
+from taichi_bone.scan.sections import bundled_scan_path, bundled_sidecar
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,9 @@ from taichi_bone.errors import BadInput
 from taichi_bone.scan.frame import Orientation, estimate_orientation
 from taichi_bone.scan.generator import Anatomy
 from taichi_bone.scan.loader import load_fbm_grid, load_image
-from taichi_bone.scan.pipeline import bundled_scan_path, bundled_section, load_section, prepare, save_fbm_png
+from taichi_bone.scan.pipeline import prepare, save_fbm_png
 from taichi_bone.scan.presets import scan_preset
+from taichi_bone.scan.sections import bundled_scan_path, bundled_section, load_section
 from taichi_bone.section import Section
 
 H_UM = 40.0

@@ -10,38 +10,32 @@ Public API:
 * :func:`generate_ct`, :func:`write_dicom`, :func:`write_tiff_stack`: synthetic clinical CT and µCT stacks
   (docs/scans.md §11); :func:`cached_prepare`: a prepared section from the on-disk cache.
 """
-from taichi_bone.scan.cache import cached_prepare
-from taichi_bone.scan.ct import CTParams, generate_ct, write_dicom, write_tiff_stack
-from taichi_bone.scan.density import References
-from taichi_bone.scan.frame import Orientation
-from taichi_bone.scan.generator import SyntheticScan, generate, generate_scan
-from taichi_bone.scan.loader import load_fbm_grid, load_image, save_section
-from taichi_bone.scan.pipeline import Stages, bundled_scan_path, bundled_section, load_section, prepare
-from taichi_bone.scan.presets import GENERATOR_VERSION, PRESETS, ScanParams, scan_preset
-from taichi_bone.scan.readers import read_scan
+#: the public names and the submodule of each, imported on first use: a run on an already-prepared section
+#: imports neither the image-processing stack (SciPy) nor the scan readers
+_EXPORTS = {
+    "cached_prepare": "cache",
+    "CTParams": "ct", "generate_ct": "ct", "write_dicom": "ct", "write_tiff_stack": "ct",
+    "References": "density",
+    "Orientation": "frame",
+    "SyntheticScan": "generator", "generate": "generator", "generate_scan": "generator",
+    "load_fbm_grid": "loader", "load_image": "loader", "save_section": "loader",
+    "Stages": "pipeline", "prepare": "pipeline",
+    "bundled_scan_path": "sections", "bundled_section": "sections", "load_section": "sections",
+    "GENERATOR_VERSION": "presets", "PRESETS": "presets", "ScanParams": "presets", "scan_preset": "presets",
+    "read_scan": "readers",
+}
 
-__all__ = [
-           "CTParams",
-           "GENERATOR_VERSION",
-           "PRESETS",
-           "Orientation",
-           "References",
-           "ScanParams",
-           "Stages",
-           "SyntheticScan",
-           "bundled_scan_path",
-           "bundled_section",
-           "cached_prepare",
-           "generate",
-           "generate_ct",
-           "generate_scan",
-           "load_fbm_grid",
-           "load_image",
-           "load_section",
-           "prepare",
-           "read_scan",
-           "save_section",
-           "scan_preset",
-           "write_dicom",
-           "write_tiff_stack",
-]
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -124,14 +124,14 @@ def cached_prepare(path, **options) -> tuple[Section, bool]:
 
     Returns (Section, hit) where hit says whether it came from the cache.
     """
-    from taichi_bone.scan.pipeline import prepare
     p = Path(path)
-    if cache_dir() is None or not p.exists():
-        return prepare(p, save_stages=False, **options)[0], False
-    key = entry_key(p, {k: options[k] for k in sorted(options)})
-    sec = load(key)
+    key = entry_key(p, {k: options[k] for k in sorted(options)}) if cache_dir() is not None and p.exists() else None
+    sec = None if key is None else load(key)
     if sec is not None:
         return sec, True
+    from taichi_bone.scan.pipeline import prepare  # the image-processing stack, only on a miss
+    if key is None:
+        return prepare(p, save_stages=False, **options)[0], False
     sec = prepare(p, save_stages=False, **options)[0]
     store(key, sec)
     return sec, False

@@ -105,7 +105,7 @@ def _source_bone(preset: str):
     """Binary bone, sub-periosteal mask and pixel size (mm) of the bundled section ``preset`` (kept per process)."""
     from taichi_bone.scan.imageops import periosteal_mask
     from taichi_bone.scan.loader import load_image
-    from taichi_bone.scan.pipeline import bundled_scan_path
+    from taichi_bone.scan.sections import bundled_scan_path
     bone, hum, _ = load_image(bundled_scan_path(preset))
     h = hum * 1e-3
     mask = periosteal_mask(bone, h)        # as prepare() finds it (the default 0.4 mm closing)

@@ -7,7 +7,6 @@ grid → crop to the section, in the model frame (y antero-posterior +anterior, 
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,13 +23,7 @@ from taichi_bone.scan.frame import (
     frame_meta,
     node_grid,
 )
-from taichi_bone.scan.loader import (
-    GRID_SUFFIXES,
-    check_pixel_um,
-    load_fbm_grid,
-    save_section,
-    to_grey,
-)
+from taichi_bone.scan.loader import check_pixel_um, save_section, to_grey
 from taichi_bone.section import Section
 
 SECTION_WIDTH_MM = (15.0, 50.0)
@@ -446,51 +439,6 @@ def prepare(scan, out_dir=None, spacing_mm: float = 0.8, pixel_um: float | None 
         if save_stages:
             stages.save(out_dir)
     return section, stages
-
-
-def load_section(path, spacing_mm: float | None = None, **prepare_kwargs) -> Section:
-    """A Section from a scan (run through :func:`prepare`, cached on disk) or an fbm grid (.npy/.csv/.nc, or a
-    folder written by ``prepare``); a folder without ``fbm.npy`` is read as a DICOM series."""
-    p = Path(path)
-    if (p.is_dir() and (p / "fbm.npy").is_file()) or p.suffix.lower() in GRID_SUFFIXES:
-        return load_fbm_grid(p, spacing_mm)
-    from taichi_bone.scan.cache import cached_prepare
-    sec, _ = cached_prepare(p, spacing_mm=0.8 if spacing_mm is None else spacing_mm, **prepare_kwargs)
-    return sec
-
-
-# ---------------------------------------------------------------- bundled scans
-
-
-def bundled_scan_path(preset: str = "young") -> Path:
-    """Path of the bundled binarised scan ``assets/<preset>.png`` (14 µm, 1-bit)."""
-    from taichi_bone.scan.presets import PRESETS
-    if preset not in PRESETS:
-        raise BadInput(f"no bundled scan {preset!r}; choose one of {', '.join(PRESETS)}")
-    from taichi_bone import assets
-    p = Path(assets.__file__).parent / f"{preset}.png"
-    if not p.is_file():
-        raise BadInput(f"the bundled scan {p} is missing; regenerate it with scripts/make_assets.py")
-    return p
-
-
-def bundled_sidecar(preset: str = "young") -> dict:
-    return json.loads(bundled_scan_path(preset).with_suffix(".json").read_text())
-
-
-_BUNDLED_CACHE: dict = {}
-
-
-def bundled_section(preset: str = "young", spacing_mm: float = 0.8) -> Section:
-    """The bundled scan prepared on the model grid (cached in memory per process and on disk; returns a copy)."""
-    from taichi_bone.scan.cache import cached_prepare
-    key = (preset, float(spacing_mm))
-    if key not in _BUNDLED_CACHE:
-        sec, _ = cached_prepare(bundled_scan_path(preset), spacing_mm=spacing_mm, threshold="binary")
-        _BUNDLED_CACHE[key] = sec
-    s = _BUNDLED_CACHE[key]
-    return Section(fbm=s.fbm.copy(), spacing_mm=s.spacing_mm, y0_mm=s.y0_mm, z0_mm=s.z0_mm,
-                   meta=json.loads(json.dumps(s.meta)))
 
 
 def save_fbm_png(section: Section, path, title: str | None = None) -> Path:
