@@ -1,9 +1,9 @@
 """Results on disk: a NetCDF4 file written as each mechanics interval finishes, and a light reader.
 
 The staggered scheme of the paper (§2.4, Fig. 2; docs/model.md §11) produces one snapshot per mechanics
-interval. :class:`ResultWriter` appends it to the file and flushes it at once (to the disk at least every
-:data:`FSYNC_EVERY_S`), so an interrupted run
-keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
+interval. :class:`ResultWriter` appends it to the file and flushes it to the operating system at once (a killed
+process loses nothing), and a background thread then waits for the disk (a power cut loses at most the intervals
+still on their way), so an interrupted run keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
 the per-member series (bone area, loads, PTH, ...) grows next to the file at the same time.
 
 Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
@@ -34,6 +34,7 @@ bottom layer of the layering in docs/CONTRIBUTING.md).
 """
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import csv
 import datetime as _dt
@@ -42,7 +43,6 @@ import json
 import math
 import os
 import shutil
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -85,12 +85,6 @@ def _fsync(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-#: an appended interval reaches the operating system at once (a killed process loses nothing) and the disk at least
-#: this often and at close (a power cut loses at most this much work); waiting for the disk at every interval cost
-#: 8 % of the 0.1 mm run (docs/benchmarks.md)
-FSYNC_EVERY_S = 10.0
 
 
 def _sync(ds, path: Path) -> None:
@@ -142,9 +136,11 @@ class ResultWriter:
                  extra_series: Mapping[str, tuple[str, str]] | None = None, write_csv: bool = True,
                  _open: netCDF4.Dataset | None = None):
         self.path = Path(path)
-        self._disk_synced = time.monotonic()
         self.section = section
         self._inside = np.flatnonzero(section.mask)   # once: Section.mask is a property over the whole grid
+        self._scratch: np.ndarray | None = None        # (K, ny·nz), NaN outside the section: each field's grid
+        self._disk: concurrent.futures.ThreadPoolExecutor | None = None
+        self._on_disk: concurrent.futures.Future | None = None   # the background fsync in flight
         self.csv_path = csv_path_for(self.path) if write_csv else None
         if _open is not None:  # resume
             self._ds = _open
@@ -273,24 +269,40 @@ class ResultWriter:
     def last_time_day(self) -> float | None:
         return None if self._n == 0 else self._last_time
 
-    def _grid(self, name: str, a) -> np.ndarray:
-        a = np.asarray(a, dtype=np.float64)
-        k, (ny, nz) = self.n_members, self.section.shape
-        n = self._inside.size
-        if a.shape == (k, ny, nz):
-            return a
-        if a.shape == (k, n) or (k == 1 and a.shape == (n,)):
-            out = np.full((k, ny * nz), np.nan)
-            out[:, self._inside] = a.reshape(k, n)   # row-major over the mask, as Section.nodes()
-            return out.reshape(k, ny, nz)
-        if k == 1 and a.shape == (ny, nz):
-            return a[None]
-        raise BadInput(f"field {name!r} has shape {a.shape}; expected (K, n) = ({k}, {n}) node values or "
+    def _field_layout(self, name: str, shape: tuple) -> str:
+        """How a snapshot field of ``shape`` is given: ``"grid"`` (K, ny, nz), ``"nodes"`` (K, n) node values, or
+        ``"one grid"`` (ny, nz) for one member; anything else is refused."""
+        k, (ny, nz), n = self.n_members, self.section.shape, self._inside.size
+        if shape == (k, ny, nz):
+            return "grid"
+        if shape == (k, n) or (k == 1 and shape == (n,)):
+            return "nodes"
+        if k == 1 and shape == (ny, nz):
+            return "one grid"
+        raise BadInput(f"field {name!r} has shape {shape}; expected (K, n) = ({k}, {n}) node values or "
                        f"(K, ny, nz) = ({k}, {ny}, {nz}) grids")
+
+    def _grid(self, name: str, a, scratch: bool = False) -> np.ndarray:
+        """``a`` on the (K, ny, nz) grid. Node values are scattered into a new array, or with ``scratch`` into the
+        writer's buffer, which the next call reuses (outside the section it stays NaN)."""
+        a = np.asarray(a, dtype=np.float64)
+        layout = self._field_layout(name, a.shape)
+        if layout == "grid":
+            return a
+        if layout == "one grid":
+            return a[None]
+        k, (ny, nz) = self.n_members, self.section.shape
+        out = self._scratch if scratch else None
+        if out is None:
+            out = np.full((k, ny * nz), np.nan)
+            if scratch:
+                self._scratch = out
+        out[:, self._inside] = a.reshape(k, -1)   # row-major over the mask, as Section.nodes()
+        return out.reshape(k, ny, nz)
 
     def append(self, time_day: float, fields: Mapping[str, Any] | None = None,
                series: Mapping[str, Any] | None = None) -> int:
-        """Write one snapshot and flush it to the operating system (to the disk every :data:`FSYNC_EVERY_S`).
+        """Write one snapshot, flush it to the operating system, and have the disk take it in the background.
 
         Args:
             time_day: simulated time of the snapshot (day), strictly after the previous one.
@@ -314,7 +326,8 @@ class ResultWriter:
             if name not in self.series:
                 raise BadInput(f"unknown series {name!r}; known series: {', '.join(self.series)} "
                                "(declare others with extra_series=)")
-        grids = {name: self._grid(name, a) for name, a in fields.items()}
+        for name, a in fields.items():       # every shape checked before anything is written
+            self._field_layout(name, np.shape(a))
         vals = {}
         for name, a in series.items():
             a = np.broadcast_to(np.asarray(a, dtype=np.float64), (self.n_members,))
@@ -330,13 +343,12 @@ class ResultWriter:
                                              f"interval needs {need / 1e6:.1f} MB"))
         if i < len(ds.dimensions["time"]):  # overwriting an incomplete record left by a crash: clear it
             k, (ny, nz) = self.n_members, self.section.shape
-            for name in self.fields:
-                grids.setdefault(name, np.full((k, ny, nz), np.nan))
+            fields = {name: fields.get(name, np.full((k, ny, nz), np.nan)) for name in self.fields}
             for name in self.series:
                 vals.setdefault(name, np.full(k, np.nan))
         try:
-            for name, g in grids.items():
-                ds[name][:, i, :, :] = g
+            for name, a in fields.items():
+                ds[name][:, i, :, :] = self._grid(name, a, scratch=True)
             for name, a in vals.items():
                 ds[name][:, i] = a
             ds.sync()             # the data on disk before the time that marks it complete
@@ -348,8 +360,7 @@ class ResultWriter:
                     for m in range(self.n_members):
                         w.writerow(self._csv_row(t, m, {s: (vals[s][m] if s in vals else np.nan)
                                                         for s in self.series}))
-            if time.monotonic() - self._disk_synced >= FSYNC_EVERY_S:
-                self._to_disk()
+            self._to_disk_in_background()
         except (OSError, RuntimeError) as e:  # netCDF4 reports HDF5 write failures as RuntimeError
             if isinstance(e, RuntimeError) and shutil.disk_usage(self.path.parent).free < need:
                 e = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -362,6 +373,8 @@ class ResultWriter:
         with contextlib.suppress(Exception):
             self._ds.close()
         self._ds = None
+        with contextlib.suppress(Exception):
+            self._stop_disk_thread()
         with contextlib.suppress(BadInput):   # what the file holds now (an interval whose time was stored counts)
             done = Result(self.path)
             self._n, self._last_time = done.n_times, float(done.times[-1]) if done.n_times else -math.inf
@@ -432,11 +445,35 @@ class ResultWriter:
         return cls(p, _section_from(ds), write_csv=write_csv, _open=ds)
 
     def _to_disk(self) -> None:
-        """Wait until the file and its series CSV are on the disk (:data:`FSYNC_EVERY_S`)."""
+        """Wait until the file and its series CSV are on the disk."""
         _fsync(self.path)
         if self.csv_path is not None and self.csv_path.exists():
             _fsync(self.csv_path)
-        self._disk_synced = time.monotonic()
+
+    def _to_disk_in_background(self) -> None:
+        """Start :meth:`_to_disk` on the writer's thread unless it is still busy with an earlier interval (then the
+        next interval, or :meth:`close`, asks again); a failed one raises here. The fsync releases the GIL, so the
+        disk takes the file while the kernels run: waiting for it at every interval cost 8 % of the 0.1 mm run,
+        at close alone 2 % (docs/benchmarks.md)."""
+        done = self._on_disk
+        if done is not None:
+            if not done.done():
+                return
+            done.result()
+        if self._disk is None:
+            self._disk = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="taichi-bone-fsync")
+        self._on_disk = self._disk.submit(self._to_disk)
+
+    def _stop_disk_thread(self) -> None:
+        """Wait for the background fsync in flight (its error, if any, is raised) and end the thread."""
+        done, self._on_disk = self._on_disk, None
+        pool, self._disk = self._disk, None
+        try:
+            if done is not None:
+                done.result()
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True)
 
     def close(self) -> None:
         """Close the file and wait until it is on the disk."""
@@ -444,6 +481,7 @@ class ResultWriter:
         if ds is not None and ds.isopen():
             try:
                 ds.close()
+                self._stop_disk_thread()
                 self._to_disk()
             except (RuntimeError, OSError) as e:
                 raise write_error(self.path, e if isinstance(e, OSError) else OSError(errno.EIO, str(e))) from None

@@ -211,3 +211,36 @@ def test_bad_input(tmp_path):
         results.open_result(tmp_path / "missing.nc")
     with pytest.raises(BadInput, match="different lengths"):
         results.ResultWriter(tmp_path / "q.nc", sec, members={"a": [1, 2], "b": [1, 2, 3]})
+
+
+def test_each_interval_goes_to_the_disk_in_the_background_and_its_failure_is_reported(tmp_path, monkeypatch):
+    """Every appended interval is fsynced by the writer's thread (coalesced while one is in flight), close waits
+    for it, and a failed fsync stops the writer with one sentence that keeps the intervals written."""
+    import errno
+    import os
+    import threading
+    synced = []
+
+    def fsync(path):
+        synced.append((threading.current_thread().name, path.name))
+
+    monkeypatch.setattr(results, "_fsync", fsync)
+    sec = disk_section()
+    write_run(tmp_path / "r.nc", sec, [0.0, 365.0, 730.0])
+    background = [p for name, p in synced if name.startswith("taichi-bone-fsync")]
+    assert background == ["r.nc", "series.csv"] * 3                 # every interval, on the writer's thread
+    assert synced[-2:] == [(threading.current_thread().name, "r.nc"), (threading.current_thread().name, "series.csv")]
+    assert not any(t.name.startswith("taichi-bone-fsync") for t in threading.enumerate())   # ended at close
+
+    def failing(path):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(results, "_fsync", failing)
+    w = results.ResultWriter(tmp_path / "q.nc", sec, n_members=2)
+    w.append(0.0, *snapshot(sec, 2, 0.0))
+    with pytest.raises(BadInput, match=r"Input/output error.*intervals up to day \d+ are kept"):
+        for t in (365.0, 730.0, 1095.0):           # the failed fsync of an earlier interval is raised at a later one
+            threading.Event().wait(0.05)
+            w.append(t, *snapshot(sec, 2, t))
+    with results.open_result(tmp_path / "q.nc") as r:
+        assert r.n_times >= 1
