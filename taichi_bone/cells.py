@@ -23,13 +23,13 @@ All functions that the kernels mirror take a packed parameter vector ``prm`` of 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq
 
-from . import units
+from . import diskcache, units
 from .errors import BadInput
 from .params import BoneParams, CellParams, ModelParams
 from .stimulus import KINDS, P_OBp_mech, beta_RANKL_mech
@@ -155,8 +155,18 @@ def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -
     if not (chain(lo)[0] > 0.0 and chain(hi)[0] < 0.0):
         raise BadInput("the old-model steady state of Appendix B has no root in OCa; check the CellParams "
                        "(D_OBp·π_rep must exceed P_OBp) and BoneParams old-model values.")
+    from scipy.optimize import brentq  # here: see stored_old_model_steady_state
     OCa = brentq(lambda v: chain(v)[0], lo, hi, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500)
     return chain(OCa)[1]
+
+
+def stored_old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -> dict:
+    """:func:`old_model_steady_state`, from the on-disk cache (:mod:`taichi_bone.diskcache`) when these parameters
+    were solved before by this code: importing SciPy's root finder costs more than a run's whole start-up may
+    (docs/benchmarks.md), and the values come back bit for bit."""
+    parts = {"what": "old_model_steady_state", "cells": asdict(cells), "bone": asdict(bone), "PTH_pM": PTH_pM,
+             "code": diskcache.source_fingerprint([Path(__file__)])}
+    return diskcache.json_entry(parts, lambda: old_model_steady_state(cells, bone, PTH_pM))
 
 
 def recalibration_factors(cells: CellParams, bone: BoneParams, PTH_normal_pM: float) -> RecalibrationFactors:
@@ -170,7 +180,7 @@ def recalibration_factors(cells: CellParams, bone: BoneParams, PTH_normal_pM: fl
 
 @lru_cache(maxsize=64)
 def _recalibration_cached(cells: CellParams, bone: BoneParams, PTH: float) -> RecalibrationFactors:
-    old = old_model_steady_state(cells, bone, PTH)
+    old = stored_old_model_steady_state(cells, bone, PTH)
     kres, kform = converted_rates(bone)
     dome = dome_coefficients(bone)
     chi_cal = float(chi_dome(bone.fbm_calibration, dome.code, dome.A_per_day, dome.a, dome.b,

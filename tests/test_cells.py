@@ -163,3 +163,38 @@ def test_packed_row_index_names_follow_the_layout():
     spelled = {"dome_a": "DOME_AEXP", "dome_b": "DOME_BEXP", "s_f": "SF"}
     for name, i in cells.PACK_INDEX.items():
         assert getattr(cells, "I_" + spelled.get(name, name.upper())) == i, name
+
+
+def test_old_model_steady_state_is_stored_bit_for_bit(tmp_path, monkeypatch):
+    """The App. B reference steady state comes from the on-disk cache exactly as solved, is solved again when its
+    entry is damaged or the parameters differ, and a warm start-up never imports SciPy's optimize."""
+    import dataclasses
+    import os
+    import subprocess
+    import sys
+
+    from taichi_bone import diskcache
+    monkeypatch.setenv("TAICHI_BONE_CACHE_DIR", str(tmp_path))
+    c, b, pth = PAPER.cells, PAPER.bone, PAPER.hormones.PTH_normal_pM
+    solved = cells.old_model_steady_state(c, b, pth)
+    assert cells.stored_old_model_steady_state(c, b, pth) == solved          # solved and stored
+    [entry] = tmp_path.glob("*.json")
+    solve = cells.old_model_steady_state
+    monkeypatch.setattr(cells, "old_model_steady_state", lambda *a: pytest.fail("solved again"))
+    stored = cells.stored_old_model_steady_state(c, b, pth)
+    assert stored == solved and all(type(v) is float for v in stored.values())
+    entry.write_text('{"OCa": 1.0')                                           # cut short: solved again
+    monkeypatch.setattr(cells, "old_model_steady_state", solve)
+    assert cells.stored_old_model_steady_state(c, b, pth) == solved
+    other = dataclasses.replace(b, OCp_old_pM=b.OCp_old_pM * 1.01)
+    assert cells.stored_old_model_steady_state(c, other, pth) == solve(c, other, pth)
+    assert len(list(tmp_path.glob("*.json"))) == 2
+    monkeypatch.setenv("TAICHI_BONE_CACHE_DIR", "off")
+    assert cells.stored_old_model_steady_state(c, b, pth) == solved and diskcache.cache_dir() is None
+    code = ("import sys; from taichi_bone import cells, params; p = params.preset('paper'); "
+            "cells.recalibration_factors(p.cells, p.bone, p.hormones.PTH_normal_pM); "
+            "print('scipy.optimize' in sys.modules)")
+    env = {**os.environ, "TAICHI_BONE_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env,
+                         cwd=tmp_path).stdout
+    assert out.strip() == "False"

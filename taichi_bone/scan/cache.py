@@ -1,58 +1,30 @@
 """On-disk cache of prepared sections, so that a scan is not prepared again on every run (docs/scans.md §7.5).
 
-An entry is keyed by the SHA-256 of the scan's bytes (every file of a DICOM folder), the
-preparation options, the package version and the source of the scan pipeline itself, so an entry
-can only be found by the exact inputs and code that made it. Entries are written to a temporary
-file and renamed into place (atomic on one file system); an entry that cannot be read back whole
-is deleted and recomputed.
-
-The folder is ``$TAICHI_BONE_CACHE_DIR`` when set, else the user cache folder
-(``$XDG_CACHE_HOME/taichi-bone``, ``~/.cache/taichi-bone``; ``%LOCALAPPDATA%\\taichi-bone`` on
-Windows, ``~/Library/Caches/taichi-bone`` on macOS). ``TAICHI_BONE_CACHE_DIR=off`` disables it.
+An entry (in the package's cache folder, :mod:`taichi_bone.diskcache`) is keyed by the SHA-256 of the scan's
+bytes (every file of a DICOM folder), the preparation options, the package version and the source of the scan
+pipeline itself, so an entry can only be found by the exact inputs and code that made it; it is written
+atomically, and one that cannot be read back whole is deleted and recomputed.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from taichi_bone import diskcache
+from taichi_bone.diskcache import cache_dir, source_fingerprint
 from taichi_bone.section import Section
 
 #: Layout version of an entry; part of the key.
 CACHE_FORMAT = 1
-_PIPELINE_FINGERPRINT: str | None = None
-
-
-def cache_dir() -> Path | None:
-    """The cache folder, or None when caching is off."""
-    env = os.environ.get("TAICHI_BONE_CACHE_DIR")
-    if env is not None:
-        return None if env.strip().lower() in ("", "off", "0", "none") else Path(env)
-    if sys.platform.startswith("win"):
-        base = Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local"))
-    elif sys.platform == "darwin":
-        base = Path.home() / "Library" / "Caches"
-    else:
-        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "taichi-bone"
 
 
 def _pipeline_fingerprint() -> str:
     """SHA-256 of the scan pipeline's source files: an edited pipeline never reads an old entry."""
-    global _PIPELINE_FINGERPRINT
-    if _PIPELINE_FINGERPRINT is None:
-        h = hashlib.sha256()
-        here = Path(__file__).resolve().parent
-        for f in sorted(here.glob("*.py")) + [here.parent / "section.py"]:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-        _PIPELINE_FINGERPRINT = h.hexdigest()
-    return _PIPELINE_FINGERPRINT
+    here = Path(__file__).resolve().parent
+    return source_fingerprint([*here.glob("*.py"), here.parent / "section.py"])
 
 
 def content_hash(path) -> str:
@@ -71,52 +43,26 @@ def content_hash(path) -> str:
 
 def entry_key(path, options: dict) -> str:
     """The key of a prepared section: content hash + options + package version + pipeline source."""
-    from taichi_bone import __version__
-    blob = json.dumps({"content": content_hash(path), "options": options, "version": __version__,
-                       "pipeline": _pipeline_fingerprint(), "format": CACHE_FORMAT}, sort_keys=True, default=repr)
-    return hashlib.sha256(blob.encode()).hexdigest()
+    return diskcache.entry_key({"content": content_hash(path), "options": options,
+                                "pipeline": _pipeline_fingerprint(), "format": CACHE_FORMAT})
+
+
+def _read(f: Path) -> Section:
+    with np.load(f, allow_pickle=False) as z:
+        return Section(fbm=np.array(z["fbm"]), spacing_mm=float(z["spacing_mm"]), y0_mm=float(z["y0_mm"]),
+                       z0_mm=float(z["z0_mm"]), meta=json.loads(str(z["meta"])))
 
 
 def load(key: str) -> Section | None:
     """The cached Section of ``key``, or None (missing, caching off, or a damaged entry, which is deleted)."""
-    folder = cache_dir()
-    if folder is None:
-        return None
-    f = folder / f"{key}.npz"
-    if not f.is_file():
-        return None
-    try:
-        with np.load(f, allow_pickle=False) as z:
-            sec = Section(fbm=np.array(z["fbm"]), spacing_mm=float(z["spacing_mm"]), y0_mm=float(z["y0_mm"]),
-                          z0_mm=float(z["z0_mm"]), meta=json.loads(str(z["meta"])))
-    except Exception:  # noqa: BLE001 - any damage (truncation, bad JSON, an invalid grid) means: recompute
-        try:
-            f.unlink()
-        except OSError:
-            pass
-        return None
-    return sec
+    return diskcache.read_or_drop(f"{key}.npz", _read)
 
 
 def store(key: str, section: Section) -> Path | None:
     """Write ``section`` under ``key`` atomically; returns the entry's path (None when caching is off or fails)."""
-    folder = cache_dir()
-    if folder is None:
-        return None
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key[:16]}.", suffix=".tmp")
-    except OSError:
-        return None            # a read-only or full disk only costs the saving, never the result
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, fbm=section.fbm, spacing_mm=section.spacing_mm, y0_mm=section.y0_mm, z0_mm=section.z0_mm,
-                     meta=json.dumps(section.meta, default=float))
-        os.replace(tmp, folder / f"{key}.npz")
-    except OSError:
-        Path(tmp).unlink(missing_ok=True)
-        return None
-    return folder / f"{key}.npz"
+    return diskcache.write_atomic(f"{key}.npz", lambda fh: np.savez(
+        fh, fbm=section.fbm, spacing_mm=section.spacing_mm, y0_mm=section.y0_mm, z0_mm=section.z0_mm,
+        meta=json.dumps(section.meta, default=float)))
 
 
 def cached_prepare(path, **options) -> tuple[Section, bool]:
