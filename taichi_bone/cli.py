@@ -84,8 +84,6 @@ def _write_json(path: Path, obj) -> Path:
 def cmd_run(args):
     import dataclasses
 
-    from . import scenarios
-    from .case import preset_banner, run_case
     scenario_file = None
     if args.scenario and args.scenario.endswith(".toml"):
         if args.config:   # the case from --config, the scenario from the file's [scenario] table
@@ -95,7 +93,13 @@ def cmd_run(args):
     cfg = _resolve(args, _flag_sets(args))
     if args.scenario is not None and cfg.scenario:
         cfg = dataclasses.replace(cfg, scenario={})   # a scenario named on the command line wins over the table
+    dumps = cfg.run.dump_pictures and not args.no_dumps
+    if dumps and not cfg.run.resume:
+        from . import fielddump
+        fielddump.start_picture_processes()           # their start overlaps Taichi's and the section's
     rt = _init(args, cfg)
+    from . import scenarios
+    from .case import preset_banner, run_case
     scen = scenarios.load_scenario(scenario_file) if scenario_file else _scenario(cfg)
     section = _section_from(cfg)
     out = Path(args.out) if args.out else Path(cfg.run.out) / scen.name
@@ -106,7 +110,7 @@ def cmd_run(args):
     _say(args, f"{scen.name}: {scen.description}; {section.mask.sum()} RVEs at {section.spacing_mm} mm; "
                f"stimulus {cfg.params.stimulus.kind}; {'resuming' if cfg.run.resume else 'writing'} {out}/")
     summary = run_case(section, cfg.params, scen, out, progress=not args.quiet,
-                       dumps=cfg.run.dump_pictures and not args.no_dumps, config_toml=saved.to_toml(),
+                       dumps=dumps, config_toml=saved.to_toml(),
                        resume=cfg.run.resume, overwrite=args.overwrite, fbm_cap=_cap(cfg),
                        runtime_info=rt.to_dict(), notify=lambda msg: _say(args, msg))
     if summary.get("already_finished"):

@@ -8,6 +8,7 @@ picture is drawn.
 """
 from __future__ import annotations
 
+import atexit
 import os
 import pickle
 import queue
@@ -32,6 +33,7 @@ __all__ = [
     "dump_result",
     "dump_snapshot",
     "mechanics_maps",
+    "start_picture_processes",
 ]
 
 
@@ -133,8 +135,13 @@ class _Painter:
         return paths
 
     def finish(self, fps: float) -> dict[str, Path]:
+        """One GIF per field, from the frames' pictures where its animator kept them all, else from the PNGs."""
         from .maps import make_gif
-        return {name: make_gif(frames, self.out_dir / f"{name}.gif", fps=fps) for name, frames in self.frames.items()}
+        gifs = {}
+        for name, frames in self.frames.items():
+            kept = self.animators[name].pixels if name in self.animators else []
+            gifs[name] = make_gif(kept if len(kept) == len(frames) else frames, self.out_dir / f"{name}.gif", fps=fps)
+        return gifs
 
 
 class _PictureProcess:
@@ -142,7 +149,7 @@ class _PictureProcess:
     threads nor a re-import of the caller's script), fed pickled messages on its stdin by a thread, so that a full
     pipe never holds up the simulation; it answers ``finish`` on its stdout."""
 
-    def __init__(self, out_dir: Path, section: Section, label: str):
+    def __init__(self):
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])       # this copy of the package, whatever the cwd
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -151,6 +158,9 @@ class _PictureProcess:
         self.outbox: queue.Queue = queue.Queue()
         self.feeder = threading.Thread(target=self._feed, name="taichi-bone pictures feeder", daemon=True)
         self.feeder.start()
+
+    def begin(self, out_dir: Path, section: Section, label: str) -> None:
+        """Give the process its pictures' folder, section and title label."""
         self.send(("start", out_dir, section, label))
 
     def send(self, message: tuple) -> None:
@@ -188,6 +198,19 @@ class _PictureProcess:
         return reply or ("error", f"the picture process stopped with exit code {code}")
 
 
+#: picture processes started ahead of their dumper (:func:`start_picture_processes`); the next dumper takes them
+_STARTED: list[_PictureProcess] = []
+
+
+def start_picture_processes() -> None:
+    """Start the background picture processes now, ahead of the :class:`SnapshotDumper` that will take them, so that
+    their own start (an interpreter and matplotlib, about a second) overlaps the caller's: the run command calls
+    this first thing (docs/benchmarks.md). Processes no dumper takes are let go at exit."""
+    if not _STARTED:
+        _STARTED.extend(_PictureProcess() for _ in range(min(PICTURE_PROCESSES, os.cpu_count() or 1)))
+        atexit.register(_PictureProcess.release_all, _STARTED)
+
+
 def _serve() -> None:
     """``python -m taichi_bone.fielddump``: paint the messages read from stdin until ``finish``, then answer
     ``("ok", gifs)`` or ``("error", traceback)`` on stdout (anything else printed goes to stderr)."""
@@ -195,6 +218,8 @@ def _serve() -> None:
     os.dup2(2, 1)
     if hasattr(os, "nice"):
         os.nice(PICTURE_NICENESS)       # the simulating process first: pictures take the idle cores
+    from .maps import import_drawing
+    import_drawing()                    # while the simulation starts, before the first snapshot arrives
     source = sys.stdin.buffer
     painter, error = None, None
     while True:
@@ -247,7 +272,10 @@ class SnapshotDumper:
         self._painter, self._workers = None, []
         if background:
             n = min(PICTURE_PROCESSES, len(self.names), os.cpu_count() or 1)
-            self._workers = [_PictureProcess(self.out_dir, section, label) for _ in range(n)]
+            started, _STARTED[:] = _STARTED[:n], _STARTED[n:]
+            self._workers = started + [_PictureProcess() for _ in range(n - len(started))]
+            for worker in self._workers:
+                worker.begin(self.out_dir, section, label)
             # a dumper dropped unfinished (the run failed) lets its processes go instead of leaving them waiting
             weakref.finalize(self, _PictureProcess.release_all, list(self._workers))
         else:

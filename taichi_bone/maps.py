@@ -34,6 +34,7 @@ __all__ = [
     "MapAnimator",
     "MapStyle",
     "draw_map",
+    "import_drawing",
     "limits_from_data",
     "make_gif",
     "new_figure",
@@ -90,6 +91,15 @@ def style_for(name: str) -> MapStyle:
 
     """The :class:`MapStyle` of a field name (a neutral style for unknown names)."""
     return STYLES.get(name, MapStyle(name, "viridis", None, None))
+
+
+def import_drawing() -> None:
+    """Import what drawing a map needs (matplotlib's Figure, Agg canvas and collections, Pillow): the picture
+    processes do it while the simulation starts."""
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.collections  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+    import PIL.Image  # noqa: F401
 
 
 def new_figure(figsize=FIGSIZE, dpi: int = DPI, layout: str | None = "constrained") -> Figure:
@@ -255,8 +265,13 @@ class MapAnimator:
     ten times faster than drawing a new figure per frame (what makes per-interval dumps cheap).
     """
 
+    #: the pictures of up to this many frames are kept (about 0.8 MB each) for the field's GIF, which then need not
+    #: read its PNGs back (decoding was a fifth of the pictures' time; docs/benchmarks.md)
+    KEEP_FRAMES = 64
+
     def __init__(self, section: Section, name: str, vmin: float, vmax: float, first_grid):
         self.section = section
+        self.pixels: list[np.ndarray] = []      # of the first KEEP_FRAMES frames
         fig = new_figure(layout=None)
         fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
         ax = fig.add_subplot()
@@ -294,7 +309,10 @@ class MapAnimator:
             ax.draw_artist(self.nc)
         self.title.set_text(title)
         ax.draw_artist(self.title)
-        return write_png(path, np.asarray(canvas.buffer_rgba())[..., :3].copy())
+        rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        if len(self.pixels) < self.KEEP_FRAMES:
+            self.pixels.append(rgb)
+        return write_png(path, rgb)
 
 
 #: the GIF palette is taken from every frame subsampled by this stride in both directions

@@ -1,4 +1,6 @@
 """Pictures: field dumps, GIFs, the viewer (headless) and every paper figure on tiny synthetic data."""
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import imageio.v3 as iio
@@ -137,6 +139,33 @@ def test_an_unfinished_dumper_lets_its_processes_go(tmp_path):
     gc.collect()
     assert [p.wait(timeout=60) for p in procs] == [0, 0]
     assert (tmp_path / "fbm" / "fbm_0000.png").exists() and not list(tmp_path.glob("*.gif"))
+
+
+def test_picture_processes_started_ahead_are_taken_or_let_go(tmp_path):
+    """Processes started ahead (the run command's first step) are the ones the next dumper draws with; those no
+    dumper takes exit with the interpreter, leaving none behind."""
+    import subprocess
+    import sys
+
+    sec = disk_section()
+    fielddump.start_picture_processes()
+    started = list(fielddump._STARTED)
+    d = fielddump.SnapshotDumper(tmp_path, sec, names=("fbm", "mu"), label="x")
+    assert d._workers == started and fielddump._STARTED == []
+    d(fake_snapshot(sec, 0.0))
+    assert d.finish().name == "fbm.gif" and all(w.proc.poll() == 0 for w in started)
+    code = ("from taichi_bone import fielddump; fielddump.start_picture_processes(); "
+            "print(' '.join(str(w.proc.pid) for w in fielddump._STARTED))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    for pid in map(int, out.stdout.split()):
+        if not Path("/proc").is_dir():
+            break
+        for _ in range(600):
+            if not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"picture process {pid} outlived its parent")
 
 
 def test_dump_snapshot_and_mechanics_maps(tmp_path):

@@ -112,6 +112,7 @@ def _install(clock: PhaseClock, worker: bool) -> None:
         clock.wrap(results.ResultWriter, name, "results")
     for name in ("__init__", "__call__", "finish"):
         clock.wrap(fielddump.SnapshotDumper, name, "pictures")
+    clock.wrap(fielddump, "start_picture_processes", "pictures")
     clock.wrap(case, "run_case", "run")
 
 
