@@ -92,6 +92,19 @@ def _sync(ds, path: Path) -> None:
     ds.sync()
 
 
+@contextlib.contextmanager
+def _chunks_written_through():
+    """Files opened and variables defined inside have no HDF5 chunk cache: by default HDF5 keeps every chunk it
+    writes (up to 64 MB per variable), so a writer's memory grew by the whole file (320 MB at 0.1 mm over 40
+    years) and each chunk was copied once more (docs/benchmarks.md). Chunks are written whole, so nothing is lost."""
+    saved = netCDF4.get_chunk_cache()
+    netCDF4.set_chunk_cache(0, 0, 1.0)
+    try:
+        yield
+    finally:
+        netCDF4.set_chunk_cache(*saved)
+
+
 def _room_for(folder: Path, nbytes: int) -> tuple[bool, int]:
     """``(room, free)``: whether ``folder``'s filesystem has ``nbytes`` free, and how many it has."""
     free = shutil.disk_usage(folder).free
@@ -165,13 +178,15 @@ class ResultWriter:
         self.n_members = int(k)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+            with _chunks_written_through():
+                ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
         except OSError as e:
             raise write_error(self.path, e) from None
         ds.set_auto_mask(False)
         self._ds = ds
         try:
-            self._define(ds, section, vals, dict(attrs or {}))
+            with _chunks_written_through():
+                self._define(ds, section, vals, dict(attrs or {}))
             ds.sync()
             if self.csv_path is not None:
                 with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
@@ -297,7 +312,8 @@ class ResultWriter:
             out = np.full((k, ny * nz), np.nan)
             if scratch:
                 self._scratch = out
-        out[:, self._inside] = a.reshape(k, -1)   # row-major over the mask, as Section.nodes()
+        for m, values in enumerate(a.reshape(k, -1)):      # row-major over the mask, as Section.nodes()
+            out[m, self._inside] = values                    # (a 1-D scatter per member: 40 % faster than 2-D)
         return out.reshape(k, ny, nz)
 
     def append(self, time_day: float, fields: Mapping[str, Any] | None = None,
@@ -432,7 +448,8 @@ class ResultWriter:
         if not p.is_file():
             raise BadInput(f"cannot resume: {str(p)!r} does not exist; start a new run instead")
         try:
-            ds = netCDF4.Dataset(p, "a")
+            with _chunks_written_through():
+                ds = netCDF4.Dataset(p, "a")
             ds.set_auto_mask(False)
         except PermissionError as e:
             raise write_error(p, e) from None

@@ -124,6 +124,7 @@ def test_quick_report_contents(quick_report):
         assert case["phases"]["frontend"] > 0 and case["phases"]["run"] > 0 and case["phases"]["results"] > 0
     assert e2e["main_job"]["phases"]["pictures"] > 0 and e2e["fine"]["phases"]["pictures"] == 0
     assert e2e["fine"]["ratio"] == e2e["fine"]["wall_s"] / e2e["fine"]["kernel_only_s"]
+    assert e2e["fine"]["ratios"] == [e2e["fine"]["ratio"]] and e2e["main_job"]["walls_s"] == [e2e["main_job"]["wall_s"]]
     st = s["startup"]
     assert {"advance_adaptive", "beam_solve"} <= set(st["frontend_per_kernel"]) and 0 < st["startup_s"]
     for name in ("advance_adaptive", "beam_solve"):
@@ -231,3 +232,9 @@ def test_bench_gpu_script_dry_run_on_the_cpu(tmp_path):
         assert rep["meta"]["complete"] and rep["meta"]["commit"] == "dry-run"
         assert {row["precision"] for row in rep["rows"] if row["group"] != "precision"} == {prec}
 
+
+
+def test_e2e_targets_count_the_median_of_the_repeats():
+    cases = [{"wall_s": w, "phases": {}} for w in (5.3, 4.1, 4.6)]
+    m = bench.groups.e2e._median_case(cases)
+    assert m["wall_s"] == 4.6 and m["walls_s"] == [5.3, 4.1, 4.6]

@@ -244,3 +244,25 @@ def test_each_interval_goes_to_the_disk_in_the_background_and_its_failure_is_rep
             w.append(t, *snapshot(sec, 2, t))
     with results.open_result(tmp_path / "q.nc") as r:
         assert r.n_times >= 1
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="reads /proc/self/statm")
+def test_the_writer_keeps_no_written_chunks_in_memory(tmp_path):
+    """HDF5's default chunk cache kept every written chunk (the whole file) in memory; the writer's stays flat."""
+    def resident_mb():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE") / 1e6
+
+    sec = disk_section(radius=110)
+    fbm = sec.nodes()[0]
+    fields = {name: np.tile(fbm, (1, 1)) for name in results.FIELDS}          # 13 fields of 380 kB each
+    w = results.ResultWriter(tmp_path / "big.nc", sec, n_members=1)
+    w.append(0.0, fields)
+    before = resident_mb()
+    for t in range(1, 25):                                                     # 120 MB of chunks
+        w.append(float(t), fields)
+    grown = resident_mb() - before
+    w.close()
+    assert grown < 30, f"the writer's memory grew by {grown:.0f} MB over 24 intervals"
+    with results.open_result(tmp_path / "big.nc") as r:
+        np.testing.assert_array_equal(r.field("h_day", 24)[0][sec.mask], fbm)
