@@ -103,6 +103,7 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
     eps = data.get("eps_xx")
     paths = []
     tag = f"{index:04d}" if index is not None else f"{time_day:010.2f}d"
+    neutral_axis = None               # contoured once for all the snapshot's frames (animators only)
     for name in _pictured(data, names):
         g = data[name]
         lo, hi = (limits or {}).get(name) or limits_from_data(name, g)
@@ -114,7 +115,10 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
         else:
             if name not in animators:
                 animators[name] = MapAnimator(section, name, lo, hi, g)
-            paths.append(animators[name].frame(path, g, title=title, eps_xx=eps, nc_mm=nc_mm))
+            if eps is not None and neutral_axis is None:
+                neutral_axis = animators[name].neutral_axis(eps) or []
+            paths.append(animators[name].frame(path, g, title=title, eps_xx=eps, nc_mm=nc_mm,
+                                               neutral_axis=neutral_axis))
     return paths
 
 

@@ -272,6 +272,7 @@ class MapAnimator:
     def __init__(self, section: Section, name: str, vmin: float, vmax: float, first_grid):
         self.section = section
         self.pixels: list[np.ndarray] = []      # of the first KEEP_FRAMES frames
+        self._neutral = None                     # the neutral axis' contour artist, made at its first frame
         fig = new_figure(layout=None)
         fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
         ax = fig.add_subplot()
@@ -289,21 +290,37 @@ class MapAnimator:
         fig.canvas.draw()
         self.background = fig.canvas.copy_from_bbox(fig.bbox)
 
-    def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None) -> Path:
-        """Write one frame as PNG and return its path."""
+    def neutral_axis(self, eps_xx) -> list | None:
+        """The paths (data coordinates) of the ε_xx = 0 contour, or None where ε_xx keeps one sign: the same for
+        every field of a snapshot, so a snapshot's frames contour it once (:func:`taichi_bone.fielddump.dump_snapshot`;
+        a contour was a fifth of a frame's time)."""
+        e = as_grid(self.section, eps_xx)
+        fin = e[np.isfinite(e)]
+        if not (fin.size and fin.min() < 0 < fin.max()):
+            return None
+        cs = self.ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k", linewidths=1.0,
+                             linestyles="--")
+        paths = cs.get_paths()
+        cs.remove()
+        return paths
+
+    def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None, neutral_axis=None) -> Path:
+        """Write one frame as PNG and return its path (``neutral_axis``: the paths of :meth:`neutral_axis` for
+        ``eps_xx``, when already contoured)."""
         canvas, ax = self.fig.canvas, self.ax
         canvas.restore_region(self.background)
         self.im.set_data(np.ma.masked_invalid(as_grid(self.section, grid)))
         ax.draw_artist(self.im)
         ax.draw_artist(self.outline)
-        if eps_xx is not None:
-            e = as_grid(self.section, eps_xx)
-            fin = e[np.isfinite(e)]
-            if fin.size and fin.min() < 0 < fin.max():
-                cs = ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k",
-                                linewidths=1.0, linestyles="--")
-                ax.draw_artist(cs)
-                cs.remove()
+        if neutral_axis is None and eps_xx is not None:
+            neutral_axis = self.neutral_axis(eps_xx)
+        if neutral_axis:
+            if self._neutral is None:     # the contour's artist, styled once by matplotlib, then only new lines
+                self._neutral = ax.contour(self.z, self.y, np.ma.masked_invalid(as_grid(self.section, eps_xx)),
+                                           levels=[0.0], colors="k", linewidths=1.0, linestyles="--")
+                self._neutral.set_animated(True)
+            self._neutral.set_paths(neutral_axis)
+            ax.draw_artist(self._neutral)
         if nc_mm is not None and all(np.isfinite(nc_mm)):
             self.nc.set_data([nc_mm[1]], [nc_mm[0]])
             ax.draw_artist(self.nc)
