@@ -23,6 +23,7 @@ All functions that the kernels mirror take a packed parameter vector ``prm`` of 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -162,10 +163,14 @@ def old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -
 
 def stored_old_model_steady_state(cells: CellParams, bone: BoneParams, PTH_pM: float) -> dict:
     """:func:`old_model_steady_state`, from the on-disk cache (:mod:`taichi_bone.diskcache`) when these parameters
-    were solved before by this code: importing SciPy's root finder costs more than a run's whole start-up may
-    (docs/benchmarks.md), and the values come back bit for bit."""
+    were solved before by this code and SciPy: a start-up then spares SciPy's import, the slowest of its imports
+    (docs/benchmarks.md), and the values come back bit for bit. Once SciPy is loaded the state is solved directly,
+    so that a study varying these parameters does not fill the cache with one entry per run."""
+    if "scipy.optimize" in sys.modules:
+        return old_model_steady_state(cells, bone, PTH_pM)
+    from importlib.metadata import version
     parts = {"what": "old_model_steady_state", "cells": asdict(cells), "bone": asdict(bone), "PTH_pM": PTH_pM,
-             "code": diskcache.source_fingerprint([Path(__file__)])}
+             "code": diskcache.source_fingerprint([Path(__file__)]), "scipy": version("scipy")}
     return diskcache.json_entry(parts, lambda: old_model_steady_state(cells, bone, PTH_pM))
 
 

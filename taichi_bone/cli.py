@@ -94,9 +94,19 @@ def cmd_run(args):
     if args.scenario is not None and cfg.scenario:
         cfg = dataclasses.replace(cfg, scenario={})   # a scenario named on the command line wins over the table
     dumps = cfg.run.dump_pictures and not args.no_dumps
+    from . import fielddump
     if dumps and not cfg.run.resume:
-        from . import fielddump
         fielddump.start_picture_processes()           # their start overlaps Taichi's and the section's
+    try:
+        return _run_resolved(args, cfg, scenario_file, dumps)
+    finally:
+        fielddump.release_started()                    # those no dumper took: the run was refused or failed
+
+
+def _run_resolved(args, cfg, scenario_file, dumps: bool) -> int:
+    """The run command once its configuration is resolved."""
+    import dataclasses
+
     rt = _init(args, cfg)
     from . import scenarios
     from .case import preset_banner, run_case

@@ -1,10 +1,10 @@
 """The package's on-disk cache: results that are slow to compute and never change for the same inputs and code.
 
 Two kinds of entries live there: prepared sections (:mod:`taichi_bone.scan.cache`) and the App. B reference steady
-state of the cell model (:func:`taichi_bone.cells.old_model_steady_state`, whose root solve needs SciPy's
-``optimize``, an import that was a quarter of a run's start-up; docs/benchmarks.md). An entry's key holds every
-input, the package version and the source of the code that computes it, so only the exact inputs and code that
-made an entry find it. Entries are written to a temporary file and renamed into place (atomic on one file
+state of the cell model (:func:`taichi_bone.cells.stored_old_model_steady_state`, whose root solve needs SciPy's
+``optimize``, a slow import for a run's start-up; docs/benchmarks.md). An entry's key holds every input, the
+package version and the source of the code that computes it, so only the exact inputs and code that made an entry
+find it. Entries are written to a temporary file and renamed into place (atomic on one file
 system); one that does not read back whole is deleted and recomputed; a failed write only costs the saving.
 
 The folder is ``$TAICHI_BONE_CACHE_DIR`` when set, else the user cache folder (``$XDG_CACHE_HOME/taichi-bone``,

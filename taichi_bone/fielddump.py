@@ -33,6 +33,7 @@ __all__ = [
     "dump_result",
     "dump_snapshot",
     "mechanics_maps",
+    "release_started",
     "start_picture_processes",
 ]
 
@@ -144,7 +145,8 @@ class _Painter:
         gifs = {}
         for name, frames in self.frames.items():
             kept = self.animators[name].pixels if name in self.animators else []
-            gifs[name] = make_gif(kept if len(kept) == len(frames) else frames, self.out_dir / f"{name}.gif", fps=fps)
+            gifs[name] = make_gif(kept if kept and len(kept) == len(frames) else frames, self.out_dir / f"{name}.gif",
+                                  fps=fps)
         return gifs
 
 
@@ -212,7 +214,14 @@ def start_picture_processes() -> None:
     this first thing (docs/benchmarks.md). Processes no dumper takes are let go at exit."""
     if not _STARTED:
         _STARTED.extend(_PictureProcess() for _ in range(min(PICTURE_PROCESSES, os.cpu_count() or 1)))
-        atexit.register(_PictureProcess.release_all, _STARTED)
+        atexit.register(release_started)
+
+
+def release_started() -> None:
+    """Let the processes of :func:`start_picture_processes` that no dumper took go (a run refused or failed before
+    its pictures; the run command calls this when it ends)."""
+    started, _STARTED[:] = list(_STARTED), []
+    _PictureProcess.release_all(started)
 
 
 def _serve() -> None:
@@ -222,10 +231,13 @@ def _serve() -> None:
     os.dup2(2, 1)
     if hasattr(os, "nice"):
         os.nice(PICTURE_NICENESS)       # the simulating process first: pictures take the idle cores
-    from .maps import import_drawing
-    import_drawing()                    # while the simulation starts, before the first snapshot arrives
-    source = sys.stdin.buffer
     painter, error = None, None
+    try:
+        from .maps import import_drawing
+        import_drawing()                # while the simulation starts, before the first snapshot arrives
+    except Exception:                   # reported to the dumper's finish(), as a failed picture is
+        error = traceback.format_exc()
+    source = sys.stdin.buffer
     while True:
         kind, *args = pickle.load(source)
         try:
@@ -257,9 +269,9 @@ class SnapshotDumper:
             that has the field and then kept for the whole run.
         every_snapshot: picture every snapshot, not only those right after a mechanics update.
         label: text added to the titles (scenario, preset).
-        background: draw in background processes (the default; up to :data:`PICTURE_PROCESSES`, started here so
-            that their imports overlap the simulation's start), not in the calling one. The pictures are the same
-            bytes either way.
+        background: draw in background processes (the default; up to :data:`PICTURE_PROCESSES`: those of
+            :func:`start_picture_processes` if the caller started them, else started here, so that their imports
+            overlap the simulation's start), not in the calling one. The pictures are the same bytes either way.
     """
 
     def __init__(self, out_dir, section: Section, fbm0=None, names: Sequence[str] = DEFAULT_FIELDS,

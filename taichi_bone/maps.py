@@ -265,13 +265,14 @@ class MapAnimator:
     ten times faster than drawing a new figure per frame (what makes per-interval dumps cheap).
     """
 
-    #: the pictures of up to this many frames are kept (about 0.8 MB each) for the field's GIF, which then need not
-    #: read its PNGs back (decoding was a fifth of the pictures' time; docs/benchmarks.md)
+    #: the pictures of a field's frames are kept (about 0.8 MB each) for its GIF, which then need not decode its PNGs
+    #: again (docs/benchmarks.md), while there are at most this many; past it they are dropped and the GIF reads the PNGs
     KEEP_FRAMES = 64
 
     def __init__(self, section: Section, name: str, vmin: float, vmax: float, first_grid):
         self.section = section
-        self.pixels: list[np.ndarray] = []      # of the first KEEP_FRAMES frames
+        self.pixels: list[np.ndarray] = []      # of every frame while there are at most KEEP_FRAMES
+        self.frames_drawn = 0
         self._neutral = None                     # the neutral axis' contour artist, made at its first frame
         fig = new_figure(layout=None)
         fig.subplots_adjust(left=0.13, right=0.97, bottom=0.11, top=0.88)
@@ -292,8 +293,7 @@ class MapAnimator:
 
     def neutral_axis(self, eps_xx) -> list | None:
         """The paths (data coordinates) of the ε_xx = 0 contour, or None where ε_xx keeps one sign: the same for
-        every field of a snapshot, so a snapshot's frames contour it once (:func:`taichi_bone.fielddump.dump_snapshot`;
-        a contour was a fifth of a frame's time)."""
+        every field of a snapshot, so a snapshot's frames contour it once (:func:`taichi_bone.fielddump.dump_snapshot`)."""
         e = as_grid(self.section, eps_xx)
         fin = e[np.isfinite(e)]
         if not (fin.size and fin.min() < 0 < fin.max()):
@@ -327,8 +327,11 @@ class MapAnimator:
         self.title.set_text(title)
         ax.draw_artist(self.title)
         rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
-        if len(self.pixels) < self.KEEP_FRAMES:
+        self.frames_drawn += 1
+        if self.frames_drawn <= self.KEEP_FRAMES:
             self.pixels.append(rgb)
+        else:
+            self.pixels.clear()
         return write_png(path, rgb)
 
 

@@ -94,9 +94,10 @@ def _sync(ds, path: Path) -> None:
 
 @contextlib.contextmanager
 def _chunks_written_through():
-    """Files opened and variables defined inside have no HDF5 chunk cache: by default HDF5 keeps every chunk it
-    writes (up to 64 MB per variable), so a writer's memory grew by the whole file (320 MB at 0.1 mm over 40
-    years) and each chunk was copied once more (docs/benchmarks.md). Chunks are written whole, so nothing is lost."""
+    """Files opened and variables defined inside have no HDF5 chunk cache. HDF5's default cache (up to 64 MB per
+    variable) keeps every chunk written, so a writer's memory would grow with its file (docs/benchmarks.md); without
+    it a snapshot grid's chunk goes straight to the file, and the small chunks of the times and series are read
+    back and rewritten at each append."""
     saved = netCDF4.get_chunk_cache()
     netCDF4.set_chunk_cache(0, 0, 1.0)
     try:
@@ -313,7 +314,7 @@ class ResultWriter:
             if scratch:
                 self._scratch = out
         for m, values in enumerate(a.reshape(k, -1)):      # row-major over the mask, as Section.nodes()
-            out[m, self._inside] = values                    # (a 1-D scatter per member: 40 % faster than 2-D)
+            out[m, self._inside] = values                    # per member: a 1-D scatter is the faster one
         return out.reshape(k, ny, nz)
 
     def append(self, time_day: float, fields: Mapping[str, Any] | None = None,
@@ -342,8 +343,9 @@ class ResultWriter:
             if name not in self.series:
                 raise BadInput(f"unknown series {name!r}; known series: {', '.join(self.series)} "
                                "(declare others with extra_series=)")
-        for name, a in fields.items():       # every shape checked before anything is written
-            self._field_layout(name, np.shape(a))
+        fields = {name: np.asarray(a, dtype=np.float64) for name, a in fields.items()}
+        for name, a in fields.items():       # every value converted and every shape checked before any write
+            self._field_layout(name, a.shape)
         vals = {}
         for name, a in series.items():
             a = np.broadcast_to(np.asarray(a, dtype=np.float64), (self.n_members,))
@@ -470,8 +472,7 @@ class ResultWriter:
     def _to_disk_in_background(self) -> None:
         """Start :meth:`_to_disk` on the writer's thread unless it is still busy with an earlier interval (then the
         next interval, or :meth:`close`, asks again); a failed one raises here. The fsync releases the GIL, so the
-        disk takes the file while the kernels run: waiting for it at every interval cost 8 % of the 0.1 mm run,
-        at close alone 2 % (docs/benchmarks.md)."""
+        disk takes the file while the kernels run instead of holding them up (docs/benchmarks.md)."""
         done = self._on_disk
         if done is not None:
             if not done.done():
@@ -497,8 +498,10 @@ class ResultWriter:
         ds, self._ds = self._ds, None
         if ds is not None and ds.isopen():
             try:
-                ds.close()
-                self._stop_disk_thread()
+                try:
+                    ds.close()
+                finally:
+                    self._stop_disk_thread()
                 self._to_disk()
             except (RuntimeError, OSError) as e:
                 raise write_error(self.path, e if isinstance(e, OSError) else OSError(errno.EIO, str(e))) from None

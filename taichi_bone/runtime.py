@@ -133,33 +133,54 @@ def _pin_policy(threads: int | None, pin: bool) -> int:
 _taichi_source_position = None
 
 
+def _one_line(text: str) -> list[str]:
+    """``textwrap.TextWrapper().wrap(text)`` without a width: tabs expanded, whitespace made spaces, the end's
+    whitespace dropped, nothing for a blank text."""
+    t = text.expandtabs().translate(_WHITESPACE_TO_SPACE)
+    return [t.rstrip()] if t.strip() else []
+
+
+_WHITESPACE_TO_SPACE = str.maketrans("\t\n\x0b\x0c\r", "     ")
+
+
 def _source_position(ctx, node) -> str:
     """Where an AST node is, as Taichi 1.7 words it for its messages (file, line, function, the source lines with
-    carets under the node), but without wrapping the lines at 80 columns."""
+    carets under the node), but without wrapping the lines at 80 columns: the same text wherever they fit."""
+    def pair(code: str, hint: str) -> str:
+        code_lines, hint_lines = _one_line(code), _one_line(hint + " " * (len(code) - len(hint)))
+        return "".join(f"{c}\n{h}\n" for c, h in zip(code_lines, hint_lines)) if code_lines else "\n\n"
+
+    def shown(ch: str) -> bool:
+        return not ch.isspace() and ch.isprintable()
+
     msg = f'File "{ctx.file}", line {node.lineno + ctx.lineno_offset}, in {ctx.func.func.__name__}:\n'
     col, end_col = ctx.indent + node.col_offset, ctx.indent + node.end_col_offset
     if node.lineno == node.end_lineno:
-        return msg + f"{ctx.src[node.lineno - 1]}\n{' ' * col}{'^' * (end_col - col)}\n"
+        return msg + pair(ctx.src[node.lineno - 1], " " * col + "^" * (end_col - col))
     last_line = node.end_lineno
     if type(node).__name__ in ("For", "While", "FunctionDef", "If"):    # a compound statement: its header only
         last_line = max(node.body[0].lineno - 1, node.lineno)
     for i in range(node.lineno - 1, last_line):
         line = ctx.src[i]
-        text = line.strip()
-        first = len(line) - len(line.lstrip())
+        last = len(line)
+        while last > 0 and not shown(line[last - 1]):
+            last -= 1
+        first = 0
+        while first < len(line) and not shown(line[first]):
+            first += 1
         if i == node.lineno - 1:
-            hint = " " * col + "^" * (first + len(text) - col)
+            hint = " " * col + "^" * (last - col)
         elif i == node.end_lineno - 1:
             hint = " " * first + "^" * (end_col - first)
         else:
-            hint = " " * first + "^" * len(text)
-        msg += f"{line}\n{hint}\n"
+            hint = " " * first + "^" * (last - first) if first < last else ""
+        msg += pair(line, hint)
     return msg
 
 
 def _lighten_front_end(ti) -> None:
     """Taichi 1.7's front end words the source position of every AST node it builds, for the messages of errors
-    that almost never come, with ``textwrap``: more than half of its time (docs/benchmarks.md). Word them the
+    that almost never come, with ``textwrap``, the slowest part of it (docs/benchmarks.md). Word them the
     same way without the wrapping. Kept for Taichi 1.7 only (another version keeps its own)."""
     from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
     global _taichi_source_position

@@ -161,11 +161,55 @@ def test_picture_processes_started_ahead_are_taken_or_let_go(tmp_path):
         if not Path("/proc").is_dir():
             break
         for _ in range(600):
-            if not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]:
+            try:
+                if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":    # exited, not yet reaped
+                    break
+            except OSError:                                                   # gone
                 break
             time.sleep(0.1)
         else:
             pytest.fail(f"picture process {pid} outlived its parent")
+
+
+def test_a_refused_run_lets_its_early_picture_processes_go(tmp_path, monkeypatch):
+    """The run command starts its picture processes first; when the run is then refused, they exit at once."""
+    from taichi_bone import cli
+    started = []
+    start = fielddump.start_picture_processes
+
+    def recorded():
+        start()
+        started.extend(fielddump._STARTED)
+
+    monkeypatch.setattr(fielddump, "start_picture_processes", recorded)
+    (tmp_path / "taken").write_text("a file where the run's folder should go")
+    assert cli.main(["run", "osteoporosis", "--quiet", "--years", "1", "--out", str(tmp_path / "taken")]) == 2
+    assert started and fielddump._STARTED == []
+    assert [w.proc.wait(timeout=60) for w in started] == [0] * len(started)
+
+
+def test_a_shared_neutral_axis_and_dropped_pixels_change_no_byte(tmp_path, monkeypatch):
+    """A frame drawn with the snapshot's contoured neutral axis is the frame that contours its own, and a field
+    whose frames outgrew KEEP_FRAMES (GIF from its PNGs) gets the GIF of the pictures kept in memory."""
+    sec = disk_section()
+    snap = fake_snapshot(sec, 365.0)
+    g, eps = sec.scatter(snap.fields["fbm"][0]), sec.scatter(snap.fields["eps_xx"][0])
+    a, b = (maps.MapAnimator(sec, "fbm", 0.0, 1.0, g) for _ in range(2))
+    a.frame(tmp_path / "own.png", g, title="t", eps_xx=eps)
+    b.frame(tmp_path / "shared.png", g, title="t", eps_xx=eps, neutral_axis=a.neutral_axis(eps))
+    assert (tmp_path / "own.png").read_bytes() == (tmp_path / "shared.png").read_bytes()
+    snaps = [fake_snapshot(sec, t) for t in (0.0, 365.0, 730.0)]
+    gifs = {}
+    for keep in (64, 2):
+        monkeypatch.setattr(maps.MapAnimator, "KEEP_FRAMES", keep)
+        d = fielddump.SnapshotDumper(tmp_path / f"keep{keep}", sec, names=("fbm",), label="x", background=False)
+        for s in snaps:
+            d(s)
+        d.finish()
+        kept = d._painter.animators["fbm"].pixels
+        assert len(kept) == (3 if keep == 64 else 0)
+        gifs[keep] = (tmp_path / f"keep{keep}" / "fbm.gif").read_bytes()
+    assert gifs[64] == gifs[2]
 
 
 def test_dump_snapshot_and_mechanics_maps(tmp_path):

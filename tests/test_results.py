@@ -214,22 +214,34 @@ def test_bad_input(tmp_path):
 
 
 def test_each_interval_goes_to_the_disk_in_the_background_and_its_failure_is_reported(tmp_path, monkeypatch):
-    """Every appended interval is fsynced by the writer's thread (coalesced while one is in flight), close waits
-    for it, and a failed fsync stops the writer with one sentence that keeps the intervals written."""
+    """An appended interval is fsynced by the writer's thread; an interval appended while that fsync is still
+    running asks for none of its own (the next one, or close, covers it); close waits for the thread and fsyncs
+    once more; a failed fsync stops the writer at its next append with the one sentence."""
+    import concurrent.futures
     import errno
     import os
     import threading
-    synced = []
+    synced, release = [], threading.Event()
 
     def fsync(path):
         synced.append((threading.current_thread().name, path.name))
+        if path.name == "r.nc" and not release.is_set():
+            release.wait(timeout=60)                  # the disk is slow: the first interval's fsync is in flight
 
     monkeypatch.setattr(results, "_fsync", fsync)
     sec = disk_section()
-    write_run(tmp_path / "r.nc", sec, [0.0, 365.0, 730.0])
-    background = [p for name, p in synced if name.startswith("taichi-bone-fsync")]
-    assert background == ["r.nc", "series.csv"] * 3                 # every interval, on the writer's thread
-    assert synced[-2:] == [(threading.current_thread().name, "r.nc"), (threading.current_thread().name, "series.csv")]
+    w = results.ResultWriter(tmp_path / "r.nc", sec, n_members=2)
+    w.append(0.0, *snapshot(sec, 2, 0.0))
+    w.append(365.0, *snapshot(sec, 2, 365.0))         # while the fsync of the first is in flight: coalesced
+    release.set()
+    concurrent.futures.wait([w._on_disk])
+    w.append(730.0, *snapshot(sec, 2, 730.0))
+    concurrent.futures.wait([w._on_disk])
+    w.close()
+    main = threading.current_thread().name
+    background = [p for name, p in synced if name != main]
+    assert background == ["r.nc", "series.csv"] * 2 and all(n.startswith("taichi-bone-fsync") for n, _ in synced[:-2])
+    assert synced[-2:] == [(main, "r.nc"), (main, "series.csv")]
     assert not any(t.name.startswith("taichi-bone-fsync") for t in threading.enumerate())   # ended at close
 
     def failing(path):
@@ -238,12 +250,11 @@ def test_each_interval_goes_to_the_disk_in_the_background_and_its_failure_is_rep
     monkeypatch.setattr(results, "_fsync", failing)
     w = results.ResultWriter(tmp_path / "q.nc", sec, n_members=2)
     w.append(0.0, *snapshot(sec, 2, 0.0))
-    with pytest.raises(BadInput, match=r"Input/output error.*intervals up to day \d+ are kept"):
-        for t in (365.0, 730.0, 1095.0):           # the failed fsync of an earlier interval is raised at a later one
-            threading.Event().wait(0.05)
-            w.append(t, *snapshot(sec, 2, t))
+    concurrent.futures.wait([w._on_disk])
+    with pytest.raises(BadInput, match=r"Input/output error.*the 2 intervals up to day 365 are kept"):
+        w.append(365.0, *snapshot(sec, 2, 365.0))
     with results.open_result(tmp_path / "q.nc") as r:
-        assert r.n_times >= 1
+        assert r.times.tolist() == [0.0, 365.0]
 
 
 @pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="reads /proc/self/statm")
@@ -264,5 +275,12 @@ def test_the_writer_keeps_no_written_chunks_in_memory(tmp_path):
     grown = resident_mb() - before
     w.close()
     assert grown < 30, f"the writer's memory grew by {grown:.0f} MB over 24 intervals"
+    w = results.ResultWriter.resume(tmp_path / "big.nc")                      # and when it continues a file
+    before = resident_mb()
+    for t in range(25, 49):
+        w.append(float(t), fields)
+    grown = resident_mb() - before
+    w.close()
+    assert grown < 30, f"the resumed writer's memory grew by {grown:.0f} MB over 24 intervals"
     with results.open_result(tmp_path / "big.nc") as r:
-        np.testing.assert_array_equal(r.field("h_day", 24)[0][sec.mask], fbm)
+        np.testing.assert_array_equal(r.field("h_day", 48)[0][sec.mask], fbm)

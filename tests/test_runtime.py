@@ -113,17 +113,27 @@ def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
 def test_front_end_words_source_positions_as_taichi_does():
     """The lighter front end (runtime._lighten_front_end) words every position of a kernel's AST as Taichi 1.7 does
     wherever the lines fit in 80 columns, and a compile error still names the file, line and code with carets."""
+    import ast
+    from types import SimpleNamespace
+
     import taichi as ti
     from taichi.lang.ast import ast_transformer_utils as U
-    if runtime.current().debug or runtime._taichi_source_position is None:
-        pytest.skip("debug kernels (or another Taichi) keep Taichi's own wording")
-    assert U.ASTTransformerContext.get_pos_info is runtime._source_position
+    if runtime.current().debug or tuple(ti.__version__[:2]) != (1, 7):
+        pytest.skip("debug kernels (and another Taichi) keep Taichi's own wording")
+    assert U.ASTTransformerContext.get_pos_info is runtime._source_position     # installed by runtime.init
+    taichi_words = runtime._taichi_source_position
+    # the corners of the wording: a tab, trailing blanks, a blank line inside a node, a compound statement
+    src = "def f(x):\n    y = (x +\n\t 1 +   \n\n         2)   \n    for i in range(3):\n        y += i\n    return y\n"
+    ctx = SimpleNamespace(file="f.py", lineno_offset=0, indent=0, src=src.split("\n"),
+                          func=SimpleNamespace(func=SimpleNamespace(__name__="f")))
+    nodes = [n for n in ast.walk(ast.parse(src)) if isinstance(n, (ast.stmt, ast.expr))]
+    assert len(nodes) > 10 and all(runtime._source_position(ctx, n) == taichi_words(ctx, n) for n in nodes)
     checked = []
 
     def both(ctx, node):
         ours = runtime._source_position(ctx, node)
         if max(len(line) for line in ctx.src[node.lineno - 1:node.end_lineno]) <= 80:
-            assert ours == runtime._taichi_source_position(ctx, node)
+            assert ours == taichi_words(ctx, node)
             checked.append(node)
         return ours
 

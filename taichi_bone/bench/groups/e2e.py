@@ -77,11 +77,11 @@ def e2e(ctx: Context) -> tuple[list, dict]:
         shutil.rmtree(d, ignore_errors=True)
         return {"wall_s": p["process_wall_s"], "phases": breakdown(p), "frontend_per_kernel": p["frontend_per_kernel"]}
 
-    def add_row(label: str, args: list[str], what: str, c: dict, **extra) -> None:
+    def add_row(label: str, args: list[str], what: str, c: dict, median: str = "wall", **extra) -> None:
         ph = c["phases"]
         walls = c.get("walls_s", [c["wall_s"]])
-        note = _describe(ph) + (f"; median of {len(walls)} ({', '.join(f'{w:.2f}' for w in walls)} s)"
-                                if len(walls) > 1 else "")
+        note = _describe(ph) + (f"; the median {median} of {len(walls)} runs (walls "
+                                f"{', '.join(f'{w:.2f}' for w in walls)} s)" if len(walls) > 1 else "")
         rows.append(ctx.row(f"{what}: {label}", compile_s=ph["frontend"], run_s=ph["run"], metric="wall",
                             value=c["wall_s"], unit="s", note=note, phases=ph,
                             frontend_per_kernel=c["frontend_per_kernel"], walls_s=walls,
@@ -112,7 +112,8 @@ def e2e(ctx: Context) -> tuple[list, dict]:
         alone = fine.pop("alone")
         fine["spacing_mm"] = spacing
         add_row(f"{fine_years:g} y at {spacing:g} mm with its results file", fine_args, "fine grid (fresh process)",
-                fine, spacing_mm=spacing, kernel_only_s=alone["wall_s"], n_rve=alone["n_rve"])
+                fine, median="ratio to the kernels", spacing_mm=spacing, kernel_only_s=alone["wall_s"],
+                n_rve=alone["n_rve"])
         rows.append(ctx.row(f"fine grid: {fine_years:g} y at {spacing:g} mm, kernels alone (warm, this process)",
                             n_rve=alone["n_rve"], spacing_mm=spacing, dt_day=alone["dt_day"],
                             n_substeps=alone["n_substeps"], run_s=alone["wall_s"], metric="wall",
