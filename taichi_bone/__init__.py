@@ -18,6 +18,8 @@ custom loops), :func:`open_result` (result files). Importing the package never i
 leaves the process environment alone; :func:`init` sets it (:func:`taichi_bone.runtime.set_environment`).
 """
 
+from ._lazy import lazy_exports as _lazy_exports
+
 __version__ = "0.1.0"
 
 PAPER_CITATION = (
@@ -45,17 +47,9 @@ _API = {
 __all__ = ["PAPER_CITATION", "__version__", *_API]
 
 
-def __getattr__(name):
-    if name in _API:
-        import importlib
-
-        from . import runtime
-        runtime.set_environment()   # the API is an entry point: no update check, no banner from taichi
-        value = getattr(importlib.import_module(f"{__name__}.{_API[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+def _entry_point_environment() -> None:
+    from . import runtime
+    runtime.set_environment()   # the API is an entry point: no update check, no banner from taichi
 
 
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = _lazy_exports(__name__, _API, on_first_use=_entry_point_environment)

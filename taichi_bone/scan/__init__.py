@@ -10,6 +10,8 @@ Public API:
 * :func:`generate_ct`, :func:`write_dicom`, :func:`write_tiff_stack`: synthetic clinical CT and µCT stacks
   (docs/scans.md §11); :func:`cached_prepare`: a prepared section from the on-disk cache.
 """
+from taichi_bone._lazy import lazy_exports as _lazy_exports
+
 #: the public names and the submodule of each, imported on first use: a run on an already-prepared section
 #: imports neither the image-processing stack (SciPy) nor the scan readers
 _EXPORTS = {
@@ -28,14 +30,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        import importlib
-        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = _lazy_exports(__name__, _EXPORTS)
