@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import BadInput
 from .params import ModelParams
+from .units import DAYS_PER_YEAR
 
 __all__ = ["RunResult", "StudyResult", "calibrate", "configure", "resolve_scenario", "resolve_section", "run",
            "run_study"]
@@ -75,7 +76,7 @@ def resolve_scenario(cfg, scenario=None):
         return scenarios.Scenario.from_dict(cfg.scenario)
     scen = scenarios.load_scenario(scenario if scenario is not None else cfg.run.scenario)
     if scen.name in ("baseline", "osteoporosis"):
-        scen = scen.with_duration(cfg.run.duration_years * 365.0)
+        scen = scen.with_duration(cfg.run.duration_years * DAYS_PER_YEAR)
     return scen
 
 
@@ -136,7 +137,7 @@ class RunResult:
     @property
     def times_years(self) -> np.ndarray:
         """Snapshot times (years)."""
-        return np.asarray(self.dataset["time_day"]) / 365.0
+        return np.asarray(self.dataset["time_day"]) / DAYS_PER_YEAR
 
     def __repr__(self) -> str:
         loss = np.atleast_1d(self.loss)

@@ -29,6 +29,7 @@ from .params import PRESET_NOTES, ModelParams
 from .scenarios import Scenario
 from .section import Section
 from .simulation import Simulation, instability_bands
+from .units import DAYS_PER_YEAR
 
 
 def progress_bar(total_days: float, enabled: bool, desc: str, start_day: float = 0.0):
@@ -41,12 +42,12 @@ def progress_bar(total_days: float, enabled: bool, desc: str, start_day: float =
     if not enabled:
         return None, lambda *a: None
     from tqdm import tqdm
-    bar = tqdm(total=round(total_days / 365.0, 3), initial=round(start_day / 365.0, 3), unit="yr", desc=desc,
+    bar = tqdm(total=round(total_days / DAYS_PER_YEAR, 3), initial=round(start_day / DAYS_PER_YEAR, 3), unit="yr", desc=desc,
                dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} yr [{elapsed}<{remaining}]")
     state = {"t": float(start_day)}
 
     def update(t_day, _dur):
-        bar.update(round((t_day - state["t"]) / 365.0, 6))
+        bar.update(round((t_day - state["t"]) / DAYS_PER_YEAR, 6))
         state["t"] = t_day
 
     return bar, update
@@ -222,7 +223,7 @@ def _write_summary(out: Path, sim, scenario, res, section, rec, wall: float, gif
                "result": str(out / "result.nc"), "gif": str(gif) if gif else None}
     if resumed_from_day is not None:
         summary["resumed_from_day"] = resumed_from_day   # wall_s, substeps and rve_steps count the resumed part
-    yearly = [i for i, t in enumerate(res.times) if abs(t - 365.0) < 1e-6]
+    yearly = [i for i, t in enumerate(res.times) if abs(t - DAYS_PER_YEAR) < 1e-6]
     if yearly:
         summary["relative_area_change_first_year"] = rel[:, yearly[0]].tolist()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -12,6 +12,7 @@ import traceback
 from pathlib import Path
 
 from . import __version__
+from .units import DAYS_PER_YEAR
 
 EPILOG = ("Results always state the parameter preset that made them. The default 'paper' preset relies on an "
           "inferred implementation convention (s_f = 100 on the fbm equation, docs/model.md §10.3); "
@@ -238,7 +239,7 @@ def _paper_study(args, out: Path):
     cfg, section = _setup(args)
     from .case import progress_bar
     years = args.years or 40.0
-    bar, update = progress_bar(years * 365.0, not args.quiet, f"study {args.which}")
+    bar, update = progress_bar(years * DAYS_PER_YEAR, not args.quiet, f"study {args.which}")
     if args.which == "dt-mech":
         r = studies.dt_mech_study(section, cfg.params, years=years, fbm_cap=_cap(cfg), progress=update)
         if bar is not None:
@@ -256,7 +257,7 @@ def _paper_study(args, out: Path):
              "preset": cfg.params.preset, "sites": {}}
         for k, lab in enumerate(rec.labels):
             r["sites"][lab] = studies.site_analysis(section, sim.fbm0, rec.snapshots[-1].fields["fbm"][k])
-            _say(args, f"{lab:>7}: loss after {rec.times_day[-1] / 365:.0f} y {-100 * rel[k, -1]:.2f} %")
+            _say(args, f"{lab:>7}: loss after {rec.times_day[-1] / DAYS_PER_YEAR:.0f} y {-100 * rel[k, -1]:.2f} %")
         _write_json(out / "study_stimulus.json", r)
     return 0
 

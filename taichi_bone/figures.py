@@ -21,6 +21,7 @@ from .case import run_case
 from .params import PRESET_NOTES, ModelParams
 from .scenarios import disuse, osteoporosis
 from .section import Section
+from .units import DAYS_PER_YEAR
 
 KINDS = ("none", "micro", "tissue")
 
@@ -109,13 +110,13 @@ def make_all(out: Path, params: ModelParams, section: Section, years: float = 40
         g = res.field("fbm", len(res.times) - 1, member=k)
         panels.append((f"Δfbm, {lab}", g - fbm_init, "fbm_change"))
     for k, lab in enumerate(KINDS):
-        panels.append((f"fbm after {t_end / 365:g} y, {lab}", res.field("fbm", len(res.times) - 1, member=k), "fbm"))
+        panels.append((f"fbm after {t_end / DAYS_PER_YEAR:g} y, {lab}", res.field("fbm", len(res.times) - 1, member=k), "fbm"))
     cap7 = "Fig. 7: change of fbm and fbm after the run; " + _caption(f"osteoporosis for {years:g} years", params,
                                                                        cap_note)
     entries.append((plots.fig7(section, panels, out / "fig7_maps.png", caption=cap7,
                                eps_xx=section.scatter(sol.eps_xx), nc_mm=nc), cap7))
 
-    times = [t for t in (0.0, 365.0 * years / 4, 365.0 * years / 2, 365.0 * years) if np.any(np.abs(res.times - t) < 1e-6)]
+    times = [t for t in (0.0, DAYS_PER_YEAR * years / 4, DAYS_PER_YEAR * years / 2, DAYS_PER_YEAR * years) if np.any(np.abs(res.times - t) < 1e-6)]
     rows = {"fbm": plots.profiles_from_result(op, "fbm", times, member=1),
             "mu": plots.profiles_from_result(op, "mu", times, member=1),
             "chi_per_day": plots.profiles_from_result(op, "chi_per_day", times, member=1)}

@@ -77,7 +77,7 @@ class Scenario:
     duration_days: float
     PTH_pM: tuple = ((0.0, "normal"),)
     load_factor: tuple = ((0.0, 1.0),)
-    output_every_days: float = 365.0
+    output_every_days: float = DAYS_PER_YEAR
     description: str = ""
 
     def __post_init__(self):

@@ -19,6 +19,7 @@ from . import schemes as registry
 from .integrators import SCHEMES, CellIntegrator, advance_numpy
 from .params import preset
 from .reference import reference_final
+from .units import DAYS_PER_YEAR
 
 
 @dataclass(frozen=True)
@@ -42,10 +43,10 @@ def default_cases() -> tuple[VerifyCase, ...]:
     """The four cases of docs/model.md §11: 5 years of osteoporotic PTH (no mechanics), 6 months of disuse."""
     paper, cons = preset("paper"), preset("consistent")
     return (
-        VerifyCase("paper PTH 5 y", "paper", paper.hormones.PTH_osteoporosis_pM, 0.0, 0.0, 0.0, 5 * 365.0),
+        VerifyCase("paper PTH 5 y", "paper", paper.hormones.PTH_osteoporosis_pM, 0.0, 0.0, 0.0, 5 * DAYS_PER_YEAR),
         VerifyCase("paper disuse 6 mo", "paper", None, paper.stimulus.kappa_micro_pM_per_day,
                    paper.stimulus.lambda_, -0.96, 182.5),
-        VerifyCase("consistent PTH 5 y", "consistent", cons.hormones.PTH_osteoporosis_pM, 0.0, 0.0, 0.0, 5 * 365.0),
+        VerifyCase("consistent PTH 5 y", "consistent", cons.hormones.PTH_osteoporosis_pM, 0.0, 0.0, 0.0, 5 * DAYS_PER_YEAR),
         VerifyCase("consistent disuse 6 mo", "consistent", None, cons.stimulus.kappa_micro_pM_per_day,
                    cons.stimulus.lambda_, -0.96, 182.5),
     )

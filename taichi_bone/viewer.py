@@ -23,6 +23,7 @@ from . import fielddump, maps
 from .errors import BadInput
 from .plots import nc_index
 from .results import DamagedResult, Result, open_result, salvage
+from .units import DAYS_PER_YEAR
 
 __all__ = ["build_viewer", "display_status", "view"]
 
@@ -99,13 +100,13 @@ def build_viewer(res: Result, fig, field: str = "fbm", member: int = 0) -> dict:
         else:
             cbar["cb"].update_normal(im)
         cbar["cb"].set_label(maps.style_for(name).label)
-        ax_map.set_title(f"{name}, t = {res.times[i] / 365.0:.2f} yr", fontsize=10)
+        ax_map.set_title(f"{name}, t = {res.times[i] / DAYS_PER_YEAR:.2f} yr", fontsize=10)
         row, col, _, _ = nc_index(res, i, member)
         for ax, x, prof, what in ((ax_py, res.y_mm, g[:, :, col], "y (mm), antero-posterior, through the NC"),
                                   (ax_pz, res.z_mm, g[:, row, :], "z (mm), medio-lateral, through the NC")):
             ax.clear()
             ax.plot(x, prof[0], color="0.6", lw=1, label="t = 0")
-            ax.plot(x, prof[i], color="C0", lw=1.5, label=f"t = {res.times[i] / 365.0:.2f} yr")
+            ax.plot(x, prof[i], color="C0", lw=1.5, label=f"t = {res.times[i] / DAYS_PER_YEAR:.2f} yr")
             ax.set_ylim(lo, hi)
             ax.set_xlabel(what, fontsize=8)
             ax.set_ylabel(name, fontsize=8)

@@ -122,11 +122,12 @@ def _worker(clock: PhaseClock, spacing_mm: float, arch: str = "cpu", precision: 
     from taichi_bone import params, runtime, scan
     from taichi_bone.scenarios import osteoporosis
     from taichi_bone.simulation import Simulation
+    from taichi_bone.units import DAYS_PER_YEAR
     runtime.init(arch=arch, precision=precision)
     section = scan.bundled_section("young", spacing_mm=spacing_mm)
     t0 = time.perf_counter()
     Simulation(section, [params.preset("paper").with_values(stimulus={"kind": "micro"})],
-               osteoporosis(10.0 / 365.0)).run()
+               osteoporosis(10.0 / DAYS_PER_YEAR)).run()
     clock.phases["first_case_s"] = time.perf_counter() - t0
     return 0
 

@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import BadInput
 from ..scenarios import Scenario
 from ..section import Section
+from ..units import DAYS_PER_YEAR
 from . import outputs as outputs_mod
 
 #: seconds to wait for an existing scheduler (and for its first worker) before giving up with exit code 2
@@ -99,7 +100,7 @@ def _simulate(chunk: Chunk, idx: list[int]) -> tuple[dict, dict, dict, list, flo
     ids = [chunk.run_ids[i] for i in idx]
     sim = Simulation(chunk.section, members, chunk.scenario, labels=[f"run{r}" for r in ids], fbm_cap=chunk.fbm_cap)
     end = float(chunk.scenario.duration_days)
-    extra = [t * 365.0 for t in chunk.times_years]
+    extra = [t * DAYS_PER_YEAR for t in chunk.times_years]
     wanted = {round(t, 9) for t in [*extra, end]}
     keep_all = any(r in chunk.field_runs for r in ids)
     fbm_at: dict = {}

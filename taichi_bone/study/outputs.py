@@ -17,6 +17,7 @@ from scipy import ndimage
 
 from ..errors import BadInput
 from ..section import Section
+from ..units import DAYS_PER_YEAR
 
 #: initial fbm at and above which a node belongs to the cortex (the same threshold for every site measure)
 CORTEX_THRESHOLD = 0.5
@@ -199,7 +200,7 @@ def _label(t_years: float) -> str:
 
 
 def _area_change(v: RunView) -> dict:
-    out = {f"area_change_{_label(t)}": v.area_change(t * 365.0) for t in v.times_years}
+    out = {f"area_change_{_label(t)}": v.area_change(t * DAYS_PER_YEAR) for t in v.times_years}
     out["area_change_end"] = v.area_change(v.end_day)
     return out
 

@@ -27,6 +27,7 @@ from ..errors import BadInput
 from ..params import ModelParams
 from ..scenarios import Scenario
 from ..section import Section
+from ..units import DAYS_PER_YEAR
 from .design import Design, parse_design
 from .outputs import check_outputs
 
@@ -271,7 +272,7 @@ def load_study(path=None, sets=(), *, text: str | None = None) -> Study:
     times = st.get("times_years", [])
     if not isinstance(times, list) or any(isinstance(t, bool) or not isinstance(t, (int, float)) for t in times):
         raise BadInput(f"study.times_years must be a list of numbers (years), got {times!r}")
-    shortest = min(s.duration_days for s in scenarios) / 365.0
+    shortest = min(s.duration_days for s in scenarios) / DAYS_PER_YEAR
     for t in times:
         if not 0 < t <= shortest + 1e-9:
             raise BadInput(f"study.times_years has {t:g}, outside (0, {shortest:g}] years of the shortest "

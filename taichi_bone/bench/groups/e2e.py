@@ -8,6 +8,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from ...units import DAYS_PER_YEAR
 from ..common import Context, osteoporosis_run
 from ..probe import run_probed
 from ..registry import benchmark_group
@@ -92,7 +93,7 @@ def e2e(ctx: Context) -> tuple[list, dict]:
         if not quick:       # quick: one run of each
             add_row("pictures, first run", years, main, case("pictures, first run", years))
         fine_args = ["--spacing-mm", str(spacing), "--years", f"{fine_years:g}", "--stimulus", "micro", "--no-dumps"]
-        osteoporosis_run(spacing, 10.0 / 365.0)                  # this process's kernels: compiled, then timed warm
+        osteoporosis_run(spacing, 10.0 / DAYS_PER_YEAR)                  # this process's kernels: compiled, then timed warm
         seconds, fines = [], []
         for _ in range(repeats):     # interleaved, so that a slow spell of the host falls on all three cases
             seconds.append(case("pictures, second run", years))
