@@ -298,11 +298,15 @@ class MapAnimator:
         fin = e[np.isfinite(e)]
         if not (fin.size and fin.min() < 0 < fin.max()):
             return None
-        cs = self.ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k", linewidths=1.0,
-                             linestyles="--")
+        cs = self._contour(e)
         paths = cs.get_paths()
         cs.remove()
         return paths
+
+    def _contour(self, e):
+        """The dashed ε_xx = 0 contour of grid ``e`` on this animator's axes."""
+        return self.ax.contour(self.z, self.y, np.ma.masked_invalid(e), levels=[0.0], colors="k", linewidths=1.0,
+                               linestyles="--")
 
     def frame(self, path, grid, title: str = "", eps_xx=None, nc_mm=None, neutral_axis=None) -> Path:
         """Write one frame as PNG and return its path (``neutral_axis``: the paths of :meth:`neutral_axis` for
@@ -316,8 +320,7 @@ class MapAnimator:
             neutral_axis = self.neutral_axis(eps_xx)
         if neutral_axis:
             if self._neutral is None:     # the contour's artist, styled once by matplotlib, then only new lines
-                self._neutral = ax.contour(self.z, self.y, np.ma.masked_invalid(as_grid(self.section, eps_xx)),
-                                           levels=[0.0], colors="k", linewidths=1.0, linestyles="--")
+                self._neutral = self._contour(as_grid(self.section, eps_xx))
                 self._neutral.set_animated(True)
             self._neutral.set_paths(neutral_axis)
             ax.draw_artist(self._neutral)

@@ -3,8 +3,9 @@
 The staggered scheme of the paper (§2.4, Fig. 2; docs/model.md §11) produces one snapshot per mechanics
 interval. :class:`ResultWriter` appends it to the file and flushes it to the operating system at once (a killed
 process loses nothing), and a background thread then waits for the disk (a power cut loses at most the intervals
-still on their way), so an interrupted run keeps every finished interval and :meth:`ResultWriter.resume` continues after the last one. A small CSV of
-the per-member series (bone area, loads, PTH, ...) grows next to the file at the same time.
+still on their way), so an interrupted run keeps every finished interval and :meth:`ResultWriter.resume`
+continues after the last one. A small CSV of the per-member series (bone area, loads, PTH, ...) grows next to the
+file at the same time.
 
 Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
 
@@ -177,17 +178,22 @@ class ResultWriter:
         self.fields = {**FIELDS, **dict(extra_fields or {})}
         self.series = {**SERIES, **dict(extra_series or {})}
         self.n_members = int(k)
+        with _chunks_written_through():       # the file and its variables
+            self._create(section, vals, dict(attrs or {}))
+        self._n = 0
+        self._last_time = -math.inf
+
+    def _create(self, section: Section, members: dict, attrs: dict) -> None:
+        """Create the file with its schema, and the series CSV with its header."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            with _chunks_written_through():
-                ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+            ds = netCDF4.Dataset(self.path, "w", format="NETCDF4")
         except OSError as e:
             raise write_error(self.path, e) from None
         ds.set_auto_mask(False)
         self._ds = ds
         try:
-            with _chunks_written_through():
-                self._define(ds, section, vals, dict(attrs or {}))
+            self._define(ds, section, members, attrs)
             ds.sync()
             if self.csv_path is not None:
                 with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
@@ -199,8 +205,6 @@ class ResultWriter:
         except Exception:
             ds.close()
             raise
-        self._n = 0
-        self._last_time = -math.inf
 
     # -- schema -----------------------------------------------------------------------------------------
     def _define(self, ds, section: Section, members: dict, attrs: dict) -> None:
@@ -298,9 +302,9 @@ class ResultWriter:
         raise BadInput(f"field {name!r} has shape {shape}; expected (K, n) = ({k}, {n}) node values or "
                        f"(K, ny, nz) = ({k}, {ny}, {nz}) grids")
 
-    def _grid(self, name: str, a, scratch: bool = False) -> np.ndarray:
-        """``a`` on the (K, ny, nz) grid. Node values are scattered into a new array, or with ``scratch`` into the
-        writer's buffer, which the next call reuses (outside the section it stays NaN)."""
+    def _grid(self, name: str, a) -> np.ndarray:
+        """``a`` on the (K, ny, nz) grid, to be written at once: node values are scattered into the writer's buffer,
+        which the next call reuses (outside the section it stays NaN)."""
         a = np.asarray(a, dtype=np.float64)
         layout = self._field_layout(name, a.shape)
         if layout == "grid":
@@ -308,11 +312,9 @@ class ResultWriter:
         if layout == "one grid":
             return a[None]
         k, (ny, nz) = self.n_members, self.section.shape
-        out = self._scratch if scratch else None
-        if out is None:
-            out = np.full((k, ny * nz), np.nan)
-            if scratch:
-                self._scratch = out
+        if self._scratch is None:
+            self._scratch = np.full((k, ny * nz), np.nan)
+        out = self._scratch
         for m, values in enumerate(a.reshape(k, -1)):      # row-major over the mask, as Section.nodes()
             out[m, self._inside] = values                    # per member: a 1-D scatter is the faster one
         return out.reshape(k, ny, nz)
@@ -366,7 +368,7 @@ class ResultWriter:
                 vals.setdefault(name, np.full(k, np.nan))
         try:
             for name, a in fields.items():
-                ds[name][:, i, :, :] = self._grid(name, a, scratch=True)
+                ds[name][:, i, :, :] = self._grid(name, a)
             for name, a in vals.items():
                 ds[name][:, i] = a
             ds.sync()             # the data on disk before the time that marks it complete

@@ -133,14 +133,14 @@ def _pin_policy(threads: int | None, pin: bool) -> int:
 _taichi_source_position = None
 
 
+_WHITESPACE_TO_SPACE = str.maketrans("\t\n\x0b\x0c\r", "     ")
+
+
 def _one_line(text: str) -> list[str]:
     """``textwrap.TextWrapper().wrap(text)`` without a width: tabs expanded, whitespace made spaces, the end's
     whitespace dropped, nothing for a blank text."""
     t = text.expandtabs().translate(_WHITESPACE_TO_SPACE)
     return [t.rstrip()] if t.strip() else []
-
-
-_WHITESPACE_TO_SPACE = str.maketrans("\t\n\x0b\x0c\r", "     ")
 
 
 def _source_position(ctx, node) -> str:

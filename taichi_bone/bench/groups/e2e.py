@@ -35,9 +35,9 @@ def _describe(ph: dict) -> str:
 REPEATS = 3
 
 
-def _median_case(cases: list[dict]) -> dict:
-    """The case with the median wall time (the lower middle one of an even number), with every repeat's wall."""
-    ordered = sorted(cases, key=lambda c: c["wall_s"])
+def _median_case(cases: list[dict], key: str = "wall_s") -> dict:
+    """The case with the median ``key`` (the lower middle one of an even number), with every repeat's wall."""
+    ordered = sorted(cases, key=lambda c: c[key])
     out = dict(ordered[(len(ordered) - 1) // 2])
     out["walls_s"] = [c["wall_s"] for c in cases]
     return out
@@ -106,10 +106,8 @@ def e2e(ctx: Context) -> tuple[list, dict]:
         if not quick:       # quick: the fine-grid case below is the run without pictures
             out["no_pictures"] = case("--no-dumps, second run", [*years, "--no-dumps"])
             add_row("--no-dumps, second run", [*years, "--no-dumps"], main, out["no_pictures"])
-        ordered = sorted(fines, key=lambda f: f["ratio"])
-        fine = dict(ordered[(len(ordered) - 1) // 2])
+        fine = _median_case(fines, key="ratio")
         fine["ratios"] = [f["ratio"] for f in fines]
-        fine["walls_s"] = [f["wall_s"] for f in fines]
         alone = fine.pop("alone")
         fine["spacing_mm"] = spacing
         add_row(f"{fine_years:g} y at {spacing:g} mm with its results file", fine_args, "fine grid (fresh process)",
