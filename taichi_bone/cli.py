@@ -572,8 +572,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-
-
     """Entry point of the ``taichi-bone`` console script; returns the exit code (0, 1 or 2)."""
     from . import runtime
     from .errors import BadInput, UnstableStep

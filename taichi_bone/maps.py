@@ -87,8 +87,6 @@ DPI = 100
 
 
 def style_for(name: str) -> MapStyle:
-
-
     """The :class:`MapStyle` of a field name (a neutral style for unknown names)."""
     return STYLES.get(name, MapStyle(name, "viridis", None, None))
 

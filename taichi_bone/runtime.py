@@ -265,8 +265,6 @@ def current() -> RuntimeInfo:
 
 
 def is_initialised() -> bool:
-
-
     """Whether :func:`init` has run in this process."""
     return _current is not None
 

@@ -145,23 +145,17 @@ HALF_YEAR = DAYS_PER_YEAR / 2.0  # 182.5 d (docs/model.md §1)
 
 
 def baseline(years: float = 40.0) -> Scenario:
-
-
     """Healthy steady state for ``years``: normal PTH, habitual loads (docs/model.md §10.1)."""
     return Scenario("baseline", years * YEAR, description="healthy steady state: PTH 2.907 pM, habitual loads")
 
 
 def osteoporosis(years: float = 40.0) -> Scenario:
-
-
     """PTH raised to P_PTH^OP from t = 0 for ``years`` (docs/model.md §10.1)."""
     return Scenario("osteoporosis", years * YEAR, PTH_pM=((0.0, "osteoporosis"),),
                     description="post-menopausal osteoporosis: PTH raised to P_PTH^OP from t = 0")
 
 
 def disuse(disuse_days: float = HALF_YEAR, reload_days: float = HALF_YEAR, load_factor: float = 0.2) -> Scenario:
-
-
     """Loads x ``load_factor`` for ``disuse_days``, then habitual loads for ``reload_days`` (spaceflight)."""
     return Scenario("disuse", disuse_days + reload_days, load_factor=((0.0, load_factor), (disuse_days, 1.0)),
                     output_every_days=disuse_days / 6.0,
@@ -173,8 +167,6 @@ BUILTIN = {"baseline": baseline, "osteoporosis": osteoporosis, "disuse": disuse,
 
 
 def builtin(name: str) -> Scenario:
-
-
     """A built-in scenario by name (baseline, osteoporosis, disuse, spaceflight)."""
     try:
         return BUILTIN[name]()

@@ -23,29 +23,11 @@ def per_cell_rate_to_per_pM_day(rate_um3_per_cell_day: float) -> float:
     return rate_um3_per_cell_day * CELLS_PER_UM3_PER_PM
 
 
-def years_to_days(years: float) -> float:
-
-
-    """Years to days (365 d per year)."""
-    return years * DAYS_PER_YEAR
-
-
-def days_to_years(days: float) -> float:
-
-
-    """Days to years (365 d per year)."""
-    return days / DAYS_PER_YEAR
-
-
 def mm_to_m(x_mm):
-
-
     """Millimetres to metres."""
     return x_mm / MM_PER_M
 
 
 def gpa_to_pa(x_gpa):
-
-
     """GPa to Pa."""
     return x_gpa * PA_PER_GPA
