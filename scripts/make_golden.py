@@ -1,14 +1,29 @@
-"""Write the golden regression file: every field of every snapshot of a short, coarse run.
+"""Write the golden regression files: every field of every snapshot of a short, coarse run, the bundled runs' bone
+area, and the tolerances the comparison allows (docs/taichi.md, "Reproducibility").
 
-``tests/test_golden.py`` compares a fresh run with this file at 1e-12 relative, so a refactor that changes any
-number is caught. Regenerate only when a change of results is intended, and say why in the commit:
+``tests/test_golden.py`` compares a fresh run with these files field by field. The allowed difference of a field is
+its measured spread (the largest difference seen between CPUs, C-library code paths and thread counts, relative to
+the field's largest magnitude) times :data:`MARGIN`, recorded in ``golden_meta.json`` with the measurements:
 
-    python scripts/make_golden.py
+    python scripts/make_golden.py                          # measure here, rewrite the files if nothing moved
+    python scripts/make_golden.py --reason "why results move"   # a change of results that is meant
+    python scripts/make_golden.py --write-run DIR          # only this machine's run, to compare with another CPU
+    python scripts/make_golden.py --spread "LABEL" DIR_A DIR_B  # record the spread of two runs (two machines)
+
+Rewriting refuses when a field would move by more than its tolerance, unless ``--reason`` says why; the reason,
+the date and the largest change are kept in the metadata's history.
 """
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
+import os
+import platform
+import subprocess
 import sys
+import tempfile
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +31,23 @@ import numpy as np
 GOLDEN_DIR = Path(__file__).resolve().parents[1] / "tests" / "golden"
 GOLDEN = GOLDEN_DIR / "osteoporosis_6y_1p6mm.npz"
 SUMMARIES = GOLDEN_DIR / "bundled_summaries.json"
+META = GOLDEN_DIR / "golden_meta.json"
 
 #: the golden cases: (label, preset, stimulus kind, scheme)
 CASES = (("paper_micro_ros4", "paper", "micro", "ros4"), ("paper_tissue_mprk22", "paper", "tissue", "mprk22"),
          ("consistent_none_rk4", "consistent", "none", "rk4"))
+CASE_LABELS = tuple(c[0] for c in CASES)
+#: the tolerance of a field is MARGIN times the largest spread measured for it
+MARGIN = 10.0
+#: smallest tolerance: a field with no measured spread may still move by a few hundred units in the last place
+#: when a sum of a few hundred terms is reordered
+TOLERANCE_FLOOR = 1e-13
+#: C-library code paths this machine can be made to take (glibc picks exp/log/pow/sin by CPU feature); the run
+#: under each must stay within the tolerances, and its spread is measured
+CODE_PATHS = {"glibc without FMA/AVX code paths": {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX"},
+              "NumPy at its x86-64 baseline (no AVX2/FMA loops)": {"NPY_DISABLE_CPU_FEATURES": "X86_V3"}}
+#: thread counts the run must give bit for bit the same results at
+THREAD_COUNTS = (1, 2, 4)
 
 
 def golden_run() -> dict[str, np.ndarray]:
@@ -56,19 +84,199 @@ def bundled_summaries() -> dict[str, list[float]]:
     return out
 
 
-def main(argv=None) -> int:
-    import argparse
-    argparse.ArgumentParser(description="Rewrite the golden regression files in tests/golden/ from fresh runs.",
-                            usage="python scripts/make_golden.py").parse_args(argv)
+def loss_percent(summaries: dict) -> float:
+    """The 40-year loss of total bone area of the main job (%), as the docs print it."""
+    area = np.asarray(summaries["osteoporosis_40y/bone_area_mm2"])
+    return float(100 * (1 - area[-1] / area[0]))
+
+
+def field_of(key: str) -> str:
+    """The field a stored array belongs to: ``case/snapshot/field`` and ``case/times_day`` give the field's name,
+    the same in every case and snapshot; the bundled summaries keep their ``run/series`` name."""
+    parts = key.split("/")
+    return parts[-1] if parts[0] in CASE_LABELS else key
+
+
+def _as_arrays(fields, summaries) -> dict[str, np.ndarray]:
+    out = {k: np.asarray(fields[k], dtype=np.float64) for k in fields}
+    out.update({k: np.asarray(v, dtype=np.float64) for k, v in summaries.items()})
+    return out
+
+
+def spread(a: dict, b: dict) -> dict[str, float]:
+    """Per field, the largest absolute difference of two runs over every case and snapshot, relative to the field's
+    largest magnitude (a normwise difference: values near zero, such as 1e-25 pM in a resorbed RVE, do not count
+    as large relative changes). Fields absent from one run are an error."""
+    if sorted(a) != sorted(b):
+        raise ValueError(f"the runs hold different arrays: {sorted(set(a) ^ set(b))[:5]}")
+    diff, scale = defaultdict(float), defaultdict(float)
+    for key in a:
+        x, y = a[key], b[key]
+        if x.shape != y.shape:
+            raise ValueError(f"{key}: shapes {x.shape} and {y.shape} differ")
+        f = field_of(key)
+        both = np.isfinite(x) & np.isfinite(y)
+        if not np.array_equal(np.isfinite(x), np.isfinite(y)):
+            diff[f] = np.inf
+        if both.any():
+            diff[f] = max(diff[f], float(np.max(np.abs(x[both] - y[both]))))
+            scale[f] = max(scale[f], float(np.max(np.abs(x[both]))))
+    return {f: (diff[f] / scale[f] if scale[f] > 0 else diff[f]) for f in sorted(diff)}
+
+
+def tolerances(spreads: dict[str, dict[str, float]], fields) -> dict[str, float]:
+    """MARGIN times the largest measured spread of each field, at least TOLERANCE_FLOOR."""
+    return {f: max(TOLERANCE_FLOOR, MARGIN * max([s.get(f, 0.0) for s in spreads.values()] or [0.0]))
+            for f in sorted(fields)}
+
+
+def compare(fresh: dict, stored: dict, tol: dict[str, float]) -> list[str]:
+    """The fields of ``fresh`` that differ from ``stored`` by more than their tolerance, each as one sentence."""
+    return [f"{f}: differs by {s:.3g} of its largest magnitude (tolerance {tol.get(f, TOLERANCE_FLOOR):.3g})"
+            for f, s in spread(fresh, stored).items() if not s <= tol.get(f, TOLERANCE_FLOOR)]
+
+
+def load_stored() -> tuple[dict, dict, dict]:
+    """(fields, summaries, meta) of the golden files."""
+    with np.load(GOLDEN) as z:
+        fields = {k: z[k] for k in z.files}
+    return fields, json.loads(SUMMARIES.read_text()), json.loads(META.read_text())
+
+
+def machine() -> dict:
+    """The CPU, C library, NumPy and Taichi of this machine, as the metadata records them."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import taichi
+    return {"cpu": cpu, "cores": os.cpu_count(), "machine": platform.machine(),
+            "libc": " ".join(platform.libc_ver()), "numpy": np.__version__,
+            "taichi": ".".join(map(str, taichi.__version__)), "python": platform.python_version()}
+
+
+def write_run(out_dir: Path, threads: int | None) -> None:
+    """This process's golden run and bundled summaries into ``out_dir`` (fields.npz, summaries.json, machine.json)."""
     from taichi_bone import runtime
-    runtime.init(arch="cpu", precision="f64")
-    data = golden_run()
+    runtime.set_environment()
+    runtime.init(arch="cpu", precision="f64", threads=threads)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "fields.npz", **golden_run())
+    (out_dir / "summaries.json").write_text(json.dumps(bundled_summaries(), indent=1))
+    (out_dir / "machine.json").write_text(json.dumps({**machine(), "threads": threads}, indent=1))
+
+
+def read_run(run_dir: Path) -> tuple[dict, dict]:
+    """(fields, summaries) of a ``--write-run`` folder."""
+    with np.load(run_dir / "fields.npz") as z:
+        fields = {k: z[k] for k in z.files}
+    return fields, json.loads((run_dir / "summaries.json").read_text())
+
+
+def _run_in_subprocess(out_dir: Path, threads: int, env: dict | None = None) -> tuple[dict, dict]:
+    """(fields, summaries) of the golden run in a fresh process (one Taichi runtime each) with ``env`` added."""
+    cmd = [sys.executable, __file__, "--write-run", str(out_dir), "--threads", str(threads)]
+    cache = out_dir.parent / f"{out_dir.name}-cache"       # no section prepared by another code path is reused
+    subprocess.run(cmd, check=True, env={**os.environ, "TAICHI_BONE_CACHE_DIR": str(cache), **(env or {})},
+                   stdout=subprocess.DEVNULL)
+    return read_run(out_dir)
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=GOLDEN_DIR, capture_output=True,
+                              text=True, check=True).stdout.strip() or None
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def regenerate(reason: str | None) -> int:
+    """Measure here, then rewrite the golden files (refusing an unexplained change of results)."""
+    old_meta = json.loads(META.read_text()) if META.is_file() else {"spread": {}, "history": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = {n: _run_in_subprocess(Path(tmp) / f"threads{n}", n) for n in THREAD_COUNTS}
+        fields, summaries = runs[THREAD_COUNTS[0]]
+        base = _as_arrays(fields, summaries)
+        for n, run in runs.items():
+            moved = {f: s for f, s in spread(base, _as_arrays(*run)).items() if s != 0}
+            if moved:
+                print(f"make_golden: the results at {n} threads differ from those at {THREAD_COUNTS[0]} thread "
+                      f"({', '.join(moved)}): find the thread-count dependence before writing a golden file",
+                      file=sys.stderr)
+                return 1
+        paths = {label: spread(base, _as_arrays(*_run_in_subprocess(Path(tmp) / f"path{i}", 2, env)))
+                 for i, (label, env) in enumerate(CODE_PATHS.items())}
+    here = machine()
+    spreads = {k: v for k, v in old_meta.get("spread", {}).items() if not k.startswith("this machine: ")}
+    for label, s in paths.items():
+        spreads[f"this machine: {label}"] = {"machine": here["cpu"], "values": s}
+    spreads["this machine: thread counts " + ", ".join(map(str, THREAD_COUNTS))] = {
+        "machine": here["cpu"], "values": {field_of(k): 0.0 for k in base}}
+    tol = tolerances({k: v["values"] for k, v in spreads.items()}, {field_of(k) for k in base})
+    change = {}
+    if GOLDEN.is_file() and SUMMARIES.is_file():
+        with np.load(GOLDEN) as z:
+            stored_fields = {k: z[k] for k in z.files}
+        stored_summaries = json.loads(SUMMARIES.read_text())
+        old = _as_arrays(stored_fields, stored_summaries)
+        change = spread(base, old) if sorted(old) == sorted(base) else {"arrays": float("inf")}
+        too_far = {f: s for f, s in change.items() if not s <= tol.get(f, TOLERANCE_FLOOR)}
+        if too_far and not reason:
+            worst = max(too_far, key=too_far.get)
+            print(f"make_golden: the results moved beyond the tolerance in {len(too_far)} fields ({worst} by "
+                  f"{too_far[worst]:.3g}); say why with --reason \"...\" to rewrite the golden files", file=sys.stderr)
+            return 2
+    history = list(old_meta.get("history", []))
+    if reason or not history:
+        history.append({"date": datetime.date.today().isoformat(), "commit_before": _git_commit(),
+                        "reason": reason or "first golden file with measured tolerances",
+                        "largest_change": {f: s for f, s in sorted(change.items(), key=lambda t: -t[1])[:5]}})
+    meta = {"what": "tests/test_golden.py allows each field to differ from these files by its tolerance, relative "
+                    "to the field's largest magnitude",
+            "written_on": here, "margin": MARGIN, "tolerance_floor": TOLERANCE_FLOOR, "tolerance": tol,
+            "spread": spreads, "loss_40y_percent": loss_percent(summaries), "history": history}
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(GOLDEN, **data)
-    print(f"wrote {GOLDEN} ({len(data)} arrays)")
-    SUMMARIES.write_text(json.dumps(bundled_summaries(), indent=1))
-    print(f"wrote {SUMMARIES}")
+    np.savez_compressed(GOLDEN, **fields)
+    SUMMARIES.write_text(json.dumps(summaries, indent=1))
+    META.write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"wrote {GOLDEN.name}, {SUMMARIES.name} and {META.name} ({len(fields)} arrays; 40-year loss "
+          f"{meta['loss_40y_percent']:.4f} %)")
     return 0
+
+
+def record_spread(label: str, run_a: Path, run_b: Path) -> int:
+    """Add the spread between two written runs (e.g. two machines' ``--write-run`` folders) to the metadata."""
+    meta = json.loads(META.read_text())
+    machines = [json.loads((d / "machine.json").read_text()).get("cpu", "?") if (d / "machine.json").is_file()
+                else "?" for d in (run_a, run_b)]
+    values = spread(_as_arrays(*read_run(run_a)), _as_arrays(*read_run(run_b)))
+    meta["spread"][label] = {"machine": " vs ".join(machines), "values": values}
+    meta["tolerance"] = tolerances({k: v["values"] for k, v in meta["spread"].items()}, meta["tolerance"])
+    META.write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"recorded the spread {label!r} in {META.name}")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Rewrite the golden regression files in tests/golden/ from fresh runs, "
+                                             "with tolerances from measured spreads.")
+    ap.add_argument("--reason", help="why the results move (recorded in the metadata); needed when they move by "
+                                     "more than the tolerance")
+    ap.add_argument("--write-run", type=Path, metavar="DIR", help="only write this machine's run into DIR")
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads of --write-run (default all)")
+    ap.add_argument("--spread", nargs=3, metavar=("LABEL", "DIR_A", "DIR_B"),
+                    help="record the spread between two --write-run folders (two machines) under LABEL")
+    args = ap.parse_args(argv)
+    if args.write_run:
+        write_run(args.write_run, args.threads)
+        return 0
+    if args.spread:
+        return record_spread(args.spread[0], Path(args.spread[1]), Path(args.spread[2]))
+    return regenerate(args.reason)
 
 
 if __name__ == "__main__":

@@ -432,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = common.add_argument_group("runtime")
     g.add_argument("--arch", choices=["cpu", "cuda", "auto"], default=None, help="Taichi backend (default cpu)")
     g.add_argument("--precision", choices=["f64", "f32"], default=None, help="kernel float precision (default f64)")
-    g.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    g.add_argument("--threads", type=int, default=None, help="CPU threads (default: $TAICHI_BONE_THREADS, else all cores)")
     g.add_argument("--quiet", action="store_true", help="no progress bar, no messages")
     g.add_argument("--debug", action="store_true", help="show tracebacks")
     g.add_argument("--debug-kernels", action="store_true", help="bounds-checked kernels (slow)")

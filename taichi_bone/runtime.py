@@ -189,6 +189,22 @@ def _lighten_front_end(ti) -> None:
         ASTTransformerContext.get_pos_info = _source_position
 
 
+#: the thread count of a process given none (as OMP_NUM_THREADS is for OpenMP): for cluster jobs, and for the CI's
+#: second pass of the tests at one thread
+THREADS_VARIABLE = "TAICHI_BONE_THREADS"
+
+
+def threads_from_environment() -> int | None:
+    """The thread count set by :data:`THREADS_VARIABLE`, or None (all cores) when it is unset or empty."""
+    text = os.environ.get(THREADS_VARIABLE, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise BadInput(f"{THREADS_VARIABLE}={text!r} is not a thread count; set it to a whole number of at least 1 "
+                       "or unset it for all cores")
+    return int(text)
+
+
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, debug: bool = False,
          offline_cache: bool = True, pin_threads: bool = False) -> RuntimeInfo:
     """Initialise Taichi once for this process.
@@ -197,7 +213,7 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         arch: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available, otherwise a clean fallback to CPU).
             ``ti.gpu`` is never requested: it probes OpenGL and segfaults on machines without a GPU.
         precision: ``"f64"`` (the reference, default) or ``"f32"``.
-        threads: CPU threads (``None``: all cores).
+        threads: CPU threads (``None``: :data:`THREADS_VARIABLE` when set, else all cores).
         debug: bounds-checked field access (slow).
         offline_cache: reuse compiled kernels between processes.
         pin_threads: pin Taichi's CPU worker threads one per CPU (:func:`pin_cpu_workers`; for benchmarks).
@@ -206,6 +222,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, 
         The :class:`RuntimeInfo` of the running backend.
     """
     global _current
+    if threads is None:
+        threads = threads_from_environment()
     if arch not in ("cpu", "cuda", "auto"):
         raise BadInput(f"unknown arch {arch!r}; use 'cpu', 'cuda' or 'auto'")
     if precision not in ("f64", "f32"):

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import libm
 from .errors import BadInput
 from .params import BoneParams
 
@@ -117,10 +118,10 @@ def chi_dome(fbm, code, A, a, b, chi_max, q, f_peak) -> np.ndarray:
     inside = (f > 0.0) & (f < 1.0)
     fs = np.where(inside, f, 0.5)
     # docs/model.md §5.2: χ = A f^a (1−f)^b, evaluated as exp(a ln f + b ln(1−f))
-    beta = A * np.exp(a * np.log(fs) + b * np.log1p(-fs))
+    beta = A * libm.exp(a * libm.log(fs) + b * libm.log1p(-fs))
     # docs/model.md §5.4: cubic rise to the peak, 1 − x^q fall to 1
-    lo = 1.0 - (1.0 - fs / f_peak) ** 3
-    hi = 1.0 - ((np.maximum(fs, f_peak) - f_peak) / (1.0 - f_peak)) ** q
+    lo = 1.0 - libm.power(1.0 - fs / f_peak, 3.0)
+    hi = 1.0 - libm.power((np.maximum(fs, f_peak) - f_peak) / (1.0 - f_peak), q)
     power = chi_max * np.where(fs <= f_peak, lo, hi)
     return np.where(inside, np.where(np.asarray(code) == 0, beta, power), 0.0)
 

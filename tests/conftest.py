@@ -21,7 +21,7 @@ def _cuda_available() -> bool:
 def taichi_runtime():
     arch = os.environ.get("TAICHI_BONE_TEST_ARCH", "cpu")
     debug = os.environ.get("TAICHI_BONE_TEST_DEBUG", "0") == "1"
-    return runtime.init(arch=arch, precision="f64", debug=debug)
+    return runtime.init(arch=arch, precision="f64", debug=debug)   # threads: TAICHI_BONE_THREADS, else all cores
 
 
 def pytest_collection_modifyitems(config, items):

@@ -110,11 +110,15 @@ def test_ensemble_members_equal_separate_runs(young, paper):
     a = paper.with_values(stimulus={"kind": "micro"})
     b = paper.with_values(stimulus={"kind": "none"}, hormones={"PTH_osteoporosis_pM": 2.96})
     scen = scenarios.osteoporosis(4.0)
-    both = Simulation(young, [a, b], scen).run()
-    sa = Simulation(young, [a], scen).run()
-    sb = Simulation(young, [b], scen).run()
-    np.testing.assert_allclose(both.bone_area_mm2[0], sa.bone_area_mm2[0], rtol=1e-13)
-    np.testing.assert_allclose(both.bone_area_mm2[1], sb.bone_area_mm2[0], rtol=1e-13)
+    both = Simulation(young, [a, b], scen).run(keep_fields=True)
+    sa = Simulation(young, [a], scen).run(keep_fields=True)
+    sb = Simulation(young, [b], scen).run(keep_fields=True)
+    np.testing.assert_array_equal(both.bone_area_mm2[0], sa.bone_area_mm2[0])      # bit for bit
+    np.testing.assert_array_equal(both.bone_area_mm2[1], sb.bone_area_mm2[0])
+    for k, single in ((0, sa), (1, sb)):
+        for snap, one in zip(both.snapshots, single.snapshots):
+            for name, a_ in one.fields.items():
+                np.testing.assert_array_equal(snap.fields[name][k], a_[0], err_msg=name)
 
 
 def test_reports_rves_in_the_unstable_band_and_capped_sensitivity(young, paper):

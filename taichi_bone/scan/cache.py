@@ -24,7 +24,7 @@ CACHE_FORMAT = 1
 def _pipeline_fingerprint() -> str:
     """SHA-256 of the scan pipeline's source files: an edited pipeline never reads an old entry."""
     here = Path(__file__).resolve().parent
-    return source_fingerprint([*here.glob("*.py"), here.parent / "section.py"])
+    return source_fingerprint([*here.glob("*.py"), here.parent / "section.py", here.parent / "libm.py"])
 
 
 def content_hash(path) -> str:

@@ -15,6 +15,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy import ndimage
 
+from taichi_bone import libm
 from taichi_bone.errors import BadInput
 
 FFT_WORKERS = 2
@@ -58,7 +59,7 @@ class DiskConvolver:
     """Convolution of images of one shape with a pixel disk of radius ``radius_px`` (FFT, 'same' size).
 
     Single-precision FFTs (3× faster than double): the disk sums of a 0/1 image are counts of at
-    most ~10⁵, reproduced to ~10⁻² counts, i.e. fbm to ~10⁻⁷.
+    most ~10⁵, reproduced to ~10⁻² counts, which :meth:`count` rounds to the exact whole numbers.
     """
 
     def __init__(self, image_shape, radius_px: int):
@@ -81,6 +82,14 @@ class DiskConvolver:
         out = sfft.irfft2(f, self.fshape, workers=FFT_WORKERS)
         h, w = self.image_shape
         return out[self.r:self.r + h, self.r:self.r + w]
+
+    def count(self, image: np.ndarray) -> np.ndarray:
+        """(H, W) float64: the number of True pixels of a boolean image in the disk at each pixel, exactly.
+
+        The FFT leaves about 10⁻² counts of round-off, which depends on the CPU (NumPy multiplies the spectra
+        with or without fused multiply-adds); rounding gives the whole counts on every machine.
+        """
+        return np.rint(self(image)).astype(np.float64)
 
 
 def mask_bbox(mask: np.ndarray, pad: int):
@@ -187,8 +196,8 @@ def fbm_field(bone: np.ndarray, mask: np.ndarray, pixel_mm: float, radius_mm: fl
     sl = mask_bbox(mask, r)          # outside the box the mask is 0: cropping changes no sum
     m = mask[sl]
     conv = DiskConvolver(m.shape, r)
-    den = conv(m)[m].astype(np.float64)
-    num = conv(bone[sl] & m)[m].astype(np.float64)
+    den = conv.count(m)[m]
+    num = conv.count(bone[sl] & m)[m]
     out = np.full(bone.shape, np.nan)
     sub = np.full(m.shape, np.nan)
     sub[m] = np.clip(num / np.maximum(den, 0.5), 0.0, 1.0)
@@ -225,8 +234,9 @@ def fbm_at_points(bone: np.ndarray, mask: np.ndarray, pixel_mm: float, rows: np.
 def _keys(x: np.ndarray, a: float = -0.5) -> np.ndarray:
     """Keys (1981) cubic-convolution kernel, Matlab's 'cubic' interpolation."""
     x = np.abs(x)
-    return np.where(x <= 1, (a + 2) * x ** 3 - (a + 3) * x ** 2 + 1,
-                    np.where(x < 2, a * x ** 3 - 5 * a * x ** 2 + 8 * a * x - 4 * a, 0.0))
+    x3 = libm.power(x, 3.0)
+    return np.where(x <= 1, (a + 2) * x3 - (a + 3) * x ** 2 + 1,
+                    np.where(x < 2, a * x3 - 5 * a * x ** 2 + 8 * a * x - 4 * a, 0.0))
 
 
 def sample_cubic(field: np.ndarray, inside: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -255,7 +265,10 @@ def sample_cubic(field: np.ndarray, inside: np.ndarray, rows: np.ndarray, cols: 
     inn = ins[II[:, :, None], JJ[:, None, :]]
     wi = _keys(ti[:, None] - offs[None, :])            # (n, 4)
     wj = _keys(tj[:, None] - offs[None, :])
-    cubic = np.einsum("ni,nij,nj->n", wi, vals, wj)
+    cubic = np.zeros(len(rows))
+    for i in range(4):            # in a fixed order: np.einsum picks its summation order by CPU
+        for j in range(4):
+            cubic += wi[:, i] * vals[:, i, j] * wj[:, j]
     out = cubic.copy()
     bad = ~inn.all(axis=(1, 2))
     if bad.any():
