@@ -475,11 +475,20 @@ def _git(*args: str) -> str | None:
     return r.stdout.strip() if r.returncode == 0 else None
 
 
+def _in_own_checkout() -> bool:
+    """Whether this package runs from a git checkout of itself: an installed copy that happens to lie inside some
+    other repository (a virtual environment in a project's folder) must not record that repository's commit."""
+    top = _git("rev-parse", "--show-toplevel")
+    root = Path(__file__).resolve().parents[1]
+    return top is not None and Path(top).resolve() == root and (root / "pyproject.toml").is_file()
+
+
 def provenance() -> dict:
-    """Where a result came from: package version, git commit (when in a checkout), library versions, date."""
+    """Where a result came from: package version, git commit (only from the package's own checkout), library
+    versions, date."""
     import numpy
 
-    commit = _git("rev-parse", "HEAD")
+    commit = _git("rev-parse", "HEAD") if _in_own_checkout() else None
     dirty = None
     if commit:
         status = _git("status", "--porcelain", "--untracked-files=no")

@@ -135,6 +135,17 @@ def test_tables_and_readme_update(tmp_path):
         config.update_readme_table(bad)
 
 
+def test_provenance_records_no_commit_of_a_repository_the_package_is_installed_in(tmp_path, monkeypatch):
+    import subprocess
+    fake = tmp_path / "project" / "taichi_bone"
+    fake.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(tmp_path / "project")], check=True)
+    subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x"],
+                   cwd=tmp_path / "project", check=True)
+    monkeypatch.setattr(config, "__file__", str(fake / "config.py"))     # an installed copy inside another repo
+    assert config.provenance()["git_commit"] is None
+
+
 def test_provenance_fields():
     p = config.provenance()
     assert p["version"] and p["python"] and p["numpy"] and p["date"]
