@@ -5,13 +5,14 @@ area, and the tolerances the comparison allows (docs/taichi.md, "Reproducibility
 its measured spread (the largest difference seen between CPUs, C-library code paths and thread counts, relative to
 the field's largest magnitude) times :data:`MARGIN`, recorded in ``golden_meta.json`` with the measurements:
 
-    python scripts/make_golden.py                          # measure here, rewrite the files if nothing moved
+    python scripts/make_golden.py                          # measure here; rewrite if no result moved
     python scripts/make_golden.py --reason "why results move"   # a change of results that is meant
     python scripts/make_golden.py --write-run DIR          # only this machine's run, to compare with another CPU
     python scripts/make_golden.py --spread "LABEL" DIR_A DIR_B  # record the spread of two runs (two machines)
 
-Rewriting refuses when a field would move by more than its tolerance, unless ``--reason`` says why; the reason,
-the date and the largest change are kept in the metadata's history.
+Rewriting refuses when any field would move, unless ``--reason`` says why (a move beyond the tolerance would fail the
+test; one within it would let the stored values drift); the reason, the date and the largest changes are kept in
+the metadata's history.
 """
 from __future__ import annotations
 
@@ -42,16 +43,18 @@ MARGIN = 10.0
 #: smallest tolerance: a field with no measured spread may still move by a few hundred units in the last place
 #: when a sum of a few hundred terms is reordered
 TOLERANCE_FLOOR = 1e-13
-#: C-library code paths this machine can be made to take (glibc picks exp/log/pow/sin by CPU feature); the run
-#: under each must stay within the tolerances, and its spread is measured
+#: code paths of the C library (glibc picks exp/log/pow/sin by CPU feature) and of NumPy (its loops by CPU) that
+#: this machine can be made to take; the spread of the run under each is measured
 CODE_PATHS = {"glibc without FMA/AVX code paths": {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX"},
-              "NumPy at its x86-64 baseline (no AVX2/FMA loops)": {"NPY_DISABLE_CPU_FEATURES": "X86_V3"}}
+              "NumPy at its x86-64 baseline (no AVX2/FMA/AVX-512 loops)":
+                  {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}}
+SWITCHES = {k for env in CODE_PATHS.values() for k in env}
 #: thread counts the run must give bit for bit the same results at
 THREAD_COUNTS = (1, 2, 4)
 
 
 def golden_run() -> dict[str, np.ndarray]:
-    """Six years of osteoporosis on the bundled young scan at 1.6 mm, one ensemble of the three cases."""
+    """Six years of osteoporosis on the bundled young scan at 1.6 mm, in each of the three cases."""
     from taichi_bone import scan, scenarios
     from taichi_bone.params import preset
     from taichi_bone.simulation import Simulation
@@ -104,9 +107,11 @@ def _as_arrays(fields, summaries) -> dict[str, np.ndarray]:
 
 
 def spread(a: dict, b: dict) -> dict[str, float]:
-    """Per field, the largest absolute difference of two runs over every case and snapshot, relative to the field's
-    largest magnitude (a normwise difference: values near zero, such as 1e-25 pM in a resorbed RVE, do not count
-    as large relative changes). Fields absent from one run are an error."""
+    """Per field, the largest absolute difference of two runs over the snapshots of a case, relative to that
+    field's largest magnitude in that case, and the largest of that over the cases (a normwise difference: values
+    near zero, such as 1e-25 pM in a resorbed RVE, do not count as large relative changes, and one case's large
+    values do not hide another's). A non-finite value where the other run has another value is an infinite
+    difference; arrays absent from one run are an error."""
     if sorted(a) != sorted(b):
         raise ValueError(f"the runs hold different arrays: {sorted(set(a) ^ set(b))[:5]}")
     diff, scale = defaultdict(float), defaultdict(float)
@@ -114,14 +119,19 @@ def spread(a: dict, b: dict) -> dict[str, float]:
         x, y = a[key], b[key]
         if x.shape != y.shape:
             raise ValueError(f"{key}: shapes {x.shape} and {y.shape} differ")
-        f = field_of(key)
+        group = (key.split("/")[0], field_of(key))
         both = np.isfinite(x) & np.isfinite(y)
-        if not np.array_equal(np.isfinite(x), np.isfinite(y)):
-            diff[f] = np.inf
+        if not np.array_equal(x[~both], y[~both], equal_nan=True):
+            diff[group] = np.inf
         if both.any():
-            diff[f] = max(diff[f], float(np.max(np.abs(x[both] - y[both]))))
-            scale[f] = max(scale[f], float(np.max(np.abs(x[both]))))
-    return {f: (diff[f] / scale[f] if scale[f] > 0 else diff[f]) for f in sorted(diff)}
+            diff[group] = max(diff[group], float(np.max(np.abs(x[both] - y[both]))))
+            scale[group] = max(scale[group], float(np.max(np.abs(x[both]))))
+        else:
+            diff[group] = max(diff[group], 0.0)
+    out = defaultdict(float)
+    for group, d in diff.items():
+        out[group[1]] = max(out[group[1]], d / scale[group] if scale[group] > 0 else d)
+    return dict(sorted(out.items()))
 
 
 def tolerances(spreads: dict[str, dict[str, float]], fields) -> dict[str, float]:
@@ -167,7 +177,8 @@ def write_run(out_dir: Path, threads: int | None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "fields.npz", **golden_run())
     (out_dir / "summaries.json").write_text(json.dumps(bundled_summaries(), indent=1))
-    (out_dir / "machine.json").write_text(json.dumps({**machine(), "threads": threads}, indent=1))
+    (out_dir / "machine.json").write_text(json.dumps({**machine(), "threads": threads, "commit": _git_commit()},
+                                                     indent=1))
 
 
 def read_run(run_dir: Path) -> tuple[dict, dict]:
@@ -181,7 +192,8 @@ def _run_in_subprocess(out_dir: Path, threads: int, env: dict | None = None) -> 
     """(fields, summaries) of the golden run in a fresh process (one Taichi runtime each) with ``env`` added."""
     cmd = [sys.executable, __file__, "--write-run", str(out_dir), "--threads", str(threads)]
     cache = out_dir.parent / f"{out_dir.name}-cache"       # no section prepared by another code path is reused
-    subprocess.run(cmd, check=True, env={**os.environ, "TAICHI_BONE_CACHE_DIR": str(cache), **(env or {})},
+    base = {k: v for k, v in os.environ.items() if k not in SWITCHES}   # the baseline takes the machine's own paths
+    subprocess.run(cmd, check=True, env={**base, "TAICHI_BONE_CACHE_DIR": str(cache), **(env or {})},
                    stdout=subprocess.DEVNULL)
     return read_run(out_dir)
 
@@ -211,10 +223,15 @@ def regenerate(reason: str | None) -> int:
         paths = {label: spread(base, _as_arrays(*_run_in_subprocess(Path(tmp) / f"path{i}", 2, env)))
                  for i, (label, env) in enumerate(CODE_PATHS.items())}
     here = machine()
-    spreads = {k: v for k, v in old_meta.get("spread", {}).items() if not k.startswith("this machine: ")}
+    bad = [label for label, s in paths.items() if not all(np.isfinite(v) for v in s.values())]
+    if bad:
+        print(f"make_golden: the run under {bad[0]} has non-finite values where the baseline has others (or "
+              "the other way round): that is a failure, not a spread", file=sys.stderr)
+        return 1
+    spreads = dict(old_meta.get("spread", {}))        # other machines' measurements stay; this CPU's are replaced
     for label, s in paths.items():
-        spreads[f"this machine: {label}"] = {"machine": here["cpu"], "values": s}
-    spreads["this machine: thread counts " + ", ".join(map(str, THREAD_COUNTS))] = {
+        spreads[f"{here['cpu']}: {label}"] = {"machine": here["cpu"], "values": s}
+    spreads[f"{here['cpu']}: thread counts " + ", ".join(map(str, THREAD_COUNTS))] = {
         "machine": here["cpu"], "values": {field_of(k): 0.0 for k in base}}
     tol = tolerances({k: v["values"] for k, v in spreads.items()}, {field_of(k) for k in base})
     change = {}
@@ -224,11 +241,13 @@ def regenerate(reason: str | None) -> int:
         stored_summaries = json.loads(SUMMARIES.read_text())
         old = _as_arrays(stored_fields, stored_summaries)
         change = spread(base, old) if sorted(old) == sorted(base) else {"arrays": float("inf")}
-        too_far = {f: s for f, s in change.items() if not s <= tol.get(f, TOLERANCE_FLOOR)}
-        if too_far and not reason:
-            worst = max(too_far, key=too_far.get)
-            print(f"make_golden: the results moved beyond the tolerance in {len(too_far)} fields ({worst} by "
-                  f"{too_far[worst]:.3g}); say why with --reason \"...\" to rewrite the golden files", file=sys.stderr)
+        moved = {f: s for f, s in change.items() if s != 0}
+        if moved and not reason:
+            worst = max(moved, key=moved.get)
+            beyond = sum(not s <= tol.get(f, TOLERANCE_FLOOR) for f, s in moved.items())
+            print(f"make_golden: the results moved in {len(moved)} fields, {beyond} of them beyond the tolerance "
+                  f"({worst} by {moved[worst]:.3g}); say why with --reason \"...\" to rewrite the golden files",
+                  file=sys.stderr)
             return 2
     history = list(old_meta.get("history", []))
     if reason or not history:
@@ -251,10 +270,15 @@ def regenerate(reason: str | None) -> int:
 def record_spread(label: str, run_a: Path, run_b: Path) -> int:
     """Add the spread between two written runs (e.g. two machines' ``--write-run`` folders) to the metadata."""
     meta = json.loads(META.read_text())
-    machines = [json.loads((d / "machine.json").read_text()).get("cpu", "?") if (d / "machine.json").is_file()
-                else "?" for d in (run_a, run_b)]
+    info = [json.loads((d / "machine.json").read_text()) if (d / "machine.json").is_file() else {}
+            for d in (run_a, run_b)]
+    if info[0].get("commit") != info[1].get("commit"):
+        print(f"make_golden: the runs come from different commits ({info[0].get('commit')} and "
+              f"{info[1].get('commit')}); write both with --write-run at one commit", file=sys.stderr)
+        return 2
     values = spread(_as_arrays(*read_run(run_a)), _as_arrays(*read_run(run_b)))
-    meta["spread"][label] = {"machine": " vs ".join(machines), "values": values}
+    meta["spread"][label] = {"machine": " vs ".join(i.get("cpu", "?") for i in info),
+                             "commit": info[0].get("commit"), "values": values}
     meta["tolerance"] = tolerances({k: v["values"] for k, v in meta["spread"].items()}, meta["tolerance"])
     META.write_text(json.dumps(meta, indent=1) + "\n")
     print(f"recorded the spread {label!r} in {META.name}")

@@ -1,9 +1,9 @@
 """exp, log, log1p and pow on arrays, each value computed by the C library's scalar function.
 
 NumPy chooses its vectorised exp/log/pow by the CPU it runs on (AVX-512 code on some CPUs, the C library on
-others), and the choices differ in the last bit. The Taichi kernels call the C library. Host values that seed a
-simulation (the steady state of every RVE, the sampling of a scan) go through these functions instead, so that they
-do not depend on which CPU NumPy found (docs/taichi.md, "Reproducibility").
+others), and the choices differ in the last bit. Host values that seed a simulation (the steady state of every
+RVE, the sampling of a scan) go through these functions instead, so that they do not depend on which CPU NumPy
+found (docs/taichi.md, "Reproducibility"); the kernels' own exp and log come from the C library too.
 """
 from __future__ import annotations
 

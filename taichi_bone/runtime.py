@@ -199,10 +199,14 @@ def threads_from_environment() -> int | None:
     text = os.environ.get(THREADS_VARIABLE, "").strip()
     if not text:
         return None
-    if not text.isdigit() or int(text) < 1:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
         raise BadInput(f"{THREADS_VARIABLE}={text!r} is not a thread count; set it to a whole number of at least 1 "
                        "or unset it for all cores")
-    return int(text)
+    return n
 
 
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None, debug: bool = False,

@@ -115,15 +115,19 @@ def chi_dome(fbm, code, A, a, b, chi_max, q, f_peak) -> np.ndarray:
         A, a, b: beta-dome coefficients; chi_max, q, f_peak: power-dome coefficients.
     """
     f = np.clip(np.asarray(fbm, dtype=np.float64), 0.0, 1.0)
+    f, code, A, a, b, chi_max, q, f_peak = np.broadcast_arrays(f, code, A, a, b, chi_max, q, f_peak)
     inside = (f > 0.0) & (f < 1.0)
-    fs = np.where(inside, f, 0.5)
+    chi = np.zeros(f.shape)
+    # each dome is evaluated only where it applies (the C library's scalar functions cost per element)
+    beta, rise = inside & (code == 0), inside & (code != 0) & (f <= f_peak)
+    fall = inside & (code != 0) & (f > f_peak)
+    fb = f[beta]
     # docs/model.md §5.2: χ = A f^a (1−f)^b, evaluated as exp(a ln f + b ln(1−f))
-    beta = A * libm.exp(a * libm.log(fs) + b * libm.log1p(-fs))
+    chi[beta] = A[beta] * libm.exp(a[beta] * libm.log(fb) + b[beta] * libm.log1p(-fb))
     # docs/model.md §5.4: cubic rise to the peak, 1 − x^q fall to 1
-    lo = 1.0 - libm.power(1.0 - fs / f_peak, 3.0)
-    hi = 1.0 - libm.power((np.maximum(fs, f_peak) - f_peak) / (1.0 - f_peak), q)
-    power = chi_max * np.where(fs <= f_peak, lo, hi)
-    return np.where(inside, np.where(np.asarray(code) == 0, beta, power), 0.0)
+    chi[rise] = chi_max[rise] * (1.0 - libm.power(1.0 - f[rise] / f_peak[rise], 3.0))
+    chi[fall] = chi_max[fall] * (1.0 - libm.power((f[fall] - f_peak[fall]) / (1.0 - f_peak[fall]), q[fall]))
+    return chi
 
 
 def chi_from_coefficients(fbm, c: DomeCoefficients) -> np.ndarray:

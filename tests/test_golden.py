@@ -45,6 +45,7 @@ def test_tolerances_are_the_measured_spreads_times_the_margin(mg):
     spreads = {k: v["values"] for k, v in meta["spread"].items()}
     assert meta["tolerance"] == mg.tolerances(spreads, meta["tolerance"])
     assert meta["margin"] == mg.MARGIN and meta["tolerance_floor"] == mg.TOLERANCE_FLOOR
+    assert all(np.isfinite(t) and t < 1e-5 for t in meta["tolerance"].values())   # no field goes unchecked
     assert any(" vs " in v["machine"] for v in meta["spread"].values())      # a second CPU was measured
     assert all(meta["history"][i]["reason"] for i in range(len(meta["history"])))
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from taichi_bone import runtime
+from taichi_bone.errors import BadInput
 
 
 def test_init_is_idempotent_and_refuses_other_settings():
@@ -30,6 +31,7 @@ def test_pinning_is_opt_in():
 _PINNED = """
 import os
 from taichi_bone import runtime
+from taichi_bone.errors import BadInput
 info = runtime.init(pin_threads=True)
 if not info.pinned_cpus:
     print("not pinned")
@@ -161,3 +163,15 @@ def test_front_end_words_source_positions_as_taichi_does():
     line = inspect.getsourcelines(broken.__wrapped__)[1] + 2
     msg = str(err.value)
     assert f'test_runtime.py", line {line}, in broken' in msg and "undefined_name * 2.0" in msg and "^" in msg
+
+
+def test_the_default_thread_count_comes_from_taichi_bone_threads(monkeypatch):
+    monkeypatch.delenv(runtime.THREADS_VARIABLE, raising=False)
+    assert runtime.threads_from_environment() is None
+    for text, n in (("", None), (" 3 ", 3), ("1", 1)):
+        monkeypatch.setenv(runtime.THREADS_VARIABLE, text)
+        assert runtime.threads_from_environment() == n
+    for text in ("0", "-2", "two", "²", "1.5"):
+        monkeypatch.setenv(runtime.THREADS_VARIABLE, text)
+        with pytest.raises(BadInput, match="TAICHI_BONE_THREADS=.* is not a thread count"):
+            runtime.threads_from_environment()

@@ -116,6 +116,7 @@ def test_ensemble_members_equal_separate_runs(young, paper):
     np.testing.assert_array_equal(both.bone_area_mm2[0], sa.bone_area_mm2[0])      # bit for bit
     np.testing.assert_array_equal(both.bone_area_mm2[1], sb.bone_area_mm2[0])
     for k, single in ((0, sa), (1, sb)):
+        assert len(both.snapshots) == len(single.snapshots)
         for snap, one in zip(both.snapshots, single.snapshots):
             for name, a_ in one.fields.items():
                 np.testing.assert_array_equal(snap.fields[name][k], a_[0], err_msg=name)

@@ -89,6 +89,8 @@ class DiskConvolver:
         The FFT leaves about 10⁻² counts of round-off, which depends on the CPU (NumPy multiplies the spectra
         with or without fused multiply-adds); rounding gives the whole counts on every machine.
         """
+        if image.dtype != bool:
+            raise TypeError("DiskConvolver.count counts the pixels of a boolean image; call the convolver itself")
         return np.rint(self(image)).astype(np.float64)
 
 
@@ -266,7 +268,7 @@ def sample_cubic(field: np.ndarray, inside: np.ndarray, rows: np.ndarray, cols: 
     wi = _keys(ti[:, None] - offs[None, :])            # (n, 4)
     wj = _keys(tj[:, None] - offs[None, :])
     cubic = np.zeros(len(rows))
-    for i in range(4):            # in a fixed order: np.einsum picks its summation order by CPU
+    for i in range(4):            # in an order written out here, not one of np.einsum's choosing
         for j in range(4):
             cubic += wi[:, i] * vals[:, i, j] * wj[:, j]
     out = cubic.copy()
