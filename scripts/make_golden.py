@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_bone.bench.common import git_commit
+
 GOLDEN_DIR = Path(__file__).resolve().parents[1] / "tests" / "golden"
 GOLDEN = GOLDEN_DIR / "osteoporosis_6y_1p6mm.npz"
 SUMMARIES = GOLDEN_DIR / "bundled_summaries.json"
@@ -146,27 +148,22 @@ def compare(fresh: dict, stored: dict, tol: dict[str, float]) -> list[str]:
             for f, s in spread(fresh, stored).items() if not s <= tol.get(f, TOLERANCE_FLOOR)]
 
 
+def _load_npz(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
 def load_stored() -> tuple[dict, dict, dict]:
     """(fields, summaries, meta) of the golden files."""
-    with np.load(GOLDEN) as z:
-        fields = {k: z[k] for k in z.files}
-    return fields, json.loads(SUMMARIES.read_text()), json.loads(META.read_text())
+    return _load_npz(GOLDEN), json.loads(SUMMARIES.read_text()), json.loads(META.read_text())
 
 
 def machine() -> dict:
-    """The CPU, C library, NumPy and Taichi of this machine, as the metadata records them."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import taichi
-    return {"cpu": cpu, "cores": os.cpu_count(), "machine": platform.machine(),
-            "libc": " ".join(platform.libc_ver()), "numpy": np.__version__,
-            "taichi": ".".join(map(str, taichi.__version__)), "python": platform.python_version()}
+    """The benchmarks' description of this machine (CPU model, cores, NumPy), with its C library and Taichi."""
+    from importlib.metadata import version
+
+    from taichi_bone.bench.common import machine_info
+    return {**machine_info(), "libc": " ".join(platform.libc_ver()), "taichi": version("taichi")}
 
 
 def write_run(out_dir: Path, threads: int | None) -> None:
@@ -177,15 +174,13 @@ def write_run(out_dir: Path, threads: int | None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "fields.npz", **golden_run())
     (out_dir / "summaries.json").write_text(json.dumps(bundled_summaries(), indent=1))
-    (out_dir / "machine.json").write_text(json.dumps({**machine(), "threads": threads, "commit": _git_commit()},
+    (out_dir / "machine.json").write_text(json.dumps({**machine(), "threads": threads, "commit": git_commit()},
                                                      indent=1))
 
 
 def read_run(run_dir: Path) -> tuple[dict, dict]:
     """(fields, summaries) of a ``--write-run`` folder."""
-    with np.load(run_dir / "fields.npz") as z:
-        fields = {k: z[k] for k in z.files}
-    return fields, json.loads((run_dir / "summaries.json").read_text())
+    return _load_npz(run_dir / "fields.npz"), json.loads((run_dir / "summaries.json").read_text())
 
 
 def _run_in_subprocess(out_dir: Path, threads: int, env: dict | None = None) -> tuple[dict, dict]:
@@ -196,14 +191,6 @@ def _run_in_subprocess(out_dir: Path, threads: int, env: dict | None = None) -> 
     subprocess.run(cmd, check=True, env={**base, "TAICHI_BONE_CACHE_DIR": str(cache), **(env or {})},
                    stdout=subprocess.DEVNULL)
     return read_run(out_dir)
-
-
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=GOLDEN_DIR, capture_output=True,
-                              text=True, check=True).stdout.strip() or None
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def regenerate(reason: str | None) -> int:
@@ -230,16 +217,13 @@ def regenerate(reason: str | None) -> int:
         return 1
     spreads = dict(old_meta.get("spread", {}))        # other machines' measurements stay; this CPU's are replaced
     for label, s in paths.items():
-        spreads[f"{here['cpu']}: {label}"] = {"machine": here["cpu"], "values": s}
-    spreads[f"{here['cpu']}: thread counts " + ", ".join(map(str, THREAD_COUNTS))] = {
-        "machine": here["cpu"], "values": {field_of(k): 0.0 for k in base}}
+        spreads[f"{here['cpu_model']}: {label}"] = {"machine": here["cpu_model"], "values": s}
+    spreads[f"{here['cpu_model']}: thread counts " + ", ".join(map(str, THREAD_COUNTS))] = {
+        "machine": here["cpu_model"], "values": {field_of(k): 0.0 for k in base}}
     tol = tolerances({k: v["values"] for k, v in spreads.items()}, {field_of(k) for k in base})
     change = {}
     if GOLDEN.is_file() and SUMMARIES.is_file():
-        with np.load(GOLDEN) as z:
-            stored_fields = {k: z[k] for k in z.files}
-        stored_summaries = json.loads(SUMMARIES.read_text())
-        old = _as_arrays(stored_fields, stored_summaries)
+        old = _as_arrays(_load_npz(GOLDEN), json.loads(SUMMARIES.read_text()))
         change = spread(base, old) if sorted(old) == sorted(base) else {"arrays": float("inf")}
         moved = {f: s for f, s in change.items() if s != 0}
         if moved and not reason:
@@ -251,7 +235,7 @@ def regenerate(reason: str | None) -> int:
             return 2
     history = list(old_meta.get("history", []))
     if reason or not history:
-        history.append({"date": datetime.date.today().isoformat(), "commit_before": _git_commit(),
+        history.append({"date": datetime.date.today().isoformat(), "commit_before": git_commit(),
                         "reason": reason or "first golden file with measured tolerances",
                         "largest_change": {f: s for f, s in sorted(change.items(), key=lambda t: -t[1])[:5]}})
     meta = {"what": "tests/test_golden.py allows each field to differ from these files by its tolerance, relative "
@@ -277,7 +261,7 @@ def record_spread(label: str, run_a: Path, run_b: Path) -> int:
               f"{info[1].get('commit')}); write both with --write-run at one commit", file=sys.stderr)
         return 2
     values = spread(_as_arrays(*read_run(run_a)), _as_arrays(*read_run(run_b)))
-    meta["spread"][label] = {"machine": " vs ".join(i.get("cpu", "?") for i in info),
+    meta["spread"][label] = {"machine": " vs ".join(i.get("cpu_model", "?") for i in info),
                              "commit": info[0].get("commit"), "values": values}
     meta["tolerance"] = tolerances({k: v["values"] for k, v in meta["spread"].items()}, meta["tolerance"])
     META.write_text(json.dumps(meta, indent=1) + "\n")

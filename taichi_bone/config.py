@@ -475,12 +475,17 @@ def _git(*args: str) -> str | None:
     return r.stdout.strip() if r.returncode == 0 else None
 
 
-def _in_own_checkout() -> bool:
-    """Whether this package runs from a git checkout of itself: an installed copy that happens to lie inside some
-    other repository (a virtual environment in a project's folder) must not record that repository's commit."""
+def own_commit() -> tuple[str | None, bool | None]:
+    """``(commit, dirty)`` of the git checkout this package runs from, or ``(None, None)``: an installed copy that
+    happens to lie inside some other repository (a virtual environment in a project's folder) must not report that
+    repository's commit."""
     top = _git("rev-parse", "--show-toplevel")
     root = Path(__file__).resolve().parents[1]
-    return top is not None and Path(top).resolve() == root and (root / "pyproject.toml").is_file()
+    if top is None or Path(top).resolve() != root or not (root / "pyproject.toml").is_file():
+        return None, None
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return commit, (bool(status) if status is not None else None)
 
 
 def provenance() -> dict:
@@ -488,11 +493,7 @@ def provenance() -> dict:
     versions, date."""
     import numpy
 
-    commit = _git("rev-parse", "HEAD") if _in_own_checkout() else None
-    dirty = None
-    if commit:
-        status = _git("status", "--porcelain", "--untracked-files=no")
-        dirty = bool(status) if status is not None else None
+    commit, dirty = own_commit()
     return {
         "package": "taichi-bone",
         "version": __version__,

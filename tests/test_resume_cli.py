@@ -97,6 +97,16 @@ def _assert_bitwise_equal(a_path, b_path):
         assert a[name].tobytes() == b[name].tobytes(), f"{name} differs"
 
 
+def test_a_run_is_bit_for_bit_the_same_at_1_2_and_4_threads(tmp_path):
+    """What the package promises on one machine (docs/taichi.md, "Reproducibility")."""
+    for n in (1, 2, 4):
+        r = _cli("run", "osteoporosis", "--years", "4", "--spacing-mm", "1.6", "--no-dumps", "--quiet",
+                 "--threads", str(n), "--out", str(tmp_path / f"threads{n}"))
+        assert r.returncode == 0, r.stderr
+    for n in (2, 4):
+        _assert_bitwise_equal(tmp_path / "threads1" / "result.nc", tmp_path / f"threads{n}" / "result.nc")
+
+
 def test_kill_9_mid_write_then_resume_is_bit_for_bit(tmp_path, capsys):
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     assert cli.main([*RUN, "--out", str(ref)]) == 0

@@ -34,14 +34,8 @@ def git_commit() -> str:
     ``TAICHI_BONE_COMMIT`` overrides it (a copy of the tree without its git history, on a GPU machine, say)."""
     if os.environ.get("TAICHI_BONE_COMMIT"):
         return os.environ["TAICHI_BONE_COMMIT"]
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                              timeout=10, check=False).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10, check=False).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    from taichi_bone.config import own_commit
+    head, dirty = own_commit()
     return (head or "unknown") + ("+dirty" if dirty and head else "")
 
 
