@@ -8,6 +8,7 @@
 #
 #   scripts/bench_gpu.sh [OUT_DIR]                 default results/bench_gpu; PYTHON=... picks the interpreter
 #   BENCH_GPU_ARCH=cpu scripts/bench_gpu.sh DIR    dry run of the same stages on the CPU (quick benchmarks)
+#   BENCH_GPU_ONLY=GROUP ...                        every benchmark stage runs only GROUP (the test of the stages)
 #
 # On a machine without taichi_bone (a bare GPU machine that cannot reach the network): the wheels in
 # .whl/ (BENCH_GPU_WHEELS=... for another folder; for that machine's Python 3.12: taichi 1.7.4 and dill) are
@@ -76,18 +77,19 @@ stage() {   # stage NAME LIMIT_S COMMAND...: run with a time limit; a failure is
 QUICK=()
 [[ "$ARCH" == cuda ]] || QUICK=(--quick)
 BENCH=("$PY" "$ROOT/scripts/bench.py" --arch "$ARCH" "${QUICK[@]}")
+only() { echo "${BENCH_GPU_ONLY:-$1}"; }   # a stage's groups, or the one group a test of the stages asks for
 
 # 1. the GPU test tier (on the CPU dry run every test skips cleanly)
 stage tests 90 bash -c "set -o pipefail; cd / && TAICHI_BONE_TEST_ARCH=$ARCH '$PY' -m pytest -q -m gpu -p no:cacheprovider \
   '$ROOT/tests/test_gpu.py' 2>&1 | tee '$OUT/tests.log'"
 # 2. float64: everything but the CPU baselines
-stage f64 240 "${BENCH[@]}" --precision f64 --only sim,precision,grid,calibration,kernel,peak --out "$OUT/f64"
+stage f64 240 "${BENCH[@]}" --precision f64 --only "$(only sim,precision,grid,calibration,kernel,peak)" --out "$OUT/f64"
 # 3. float32: the 40-year run, its error against float64, the kernel throughput
-stage f32 75 "${BENCH[@]}" --precision f32 --only sim,precision,kernel --out "$OUT/f32"
+stage f32 75 "${BENCH[@]}" --precision f32 --only "$(only sim,precision,kernel)" --out "$OUT/f32"
 # 4. the NumPy and SciPy baselines against the CUDA kernel (the baselines themselves run on the CPU)
-stage baselines 75 "${BENCH[@]}" --precision f64 --only baselines --out "$OUT/baselines"
+stage baselines 75 "${BENCH[@]}" --precision f64 --only "$(only baselines)" --out "$OUT/baselines"
 # 5. end to end: a worker's start-up and the README main job / the fine-grid run as fresh processes on the GPU
-stage e2e 90 "${BENCH[@]}" --precision f64 --only startup,e2e --out "$OUT/e2e"
+stage e2e 90 "${BENCH[@]}" --precision f64 --only "$(only startup,e2e)" --out "$OUT/e2e"
 
 echo "bench_gpu: results in $OUT (tests.log, f64/, f32/, baselines/, e2e/); exit $status"
 exit $status

@@ -216,9 +216,11 @@ def test_bench_gpu_script_skips_cleanly_without_a_gpu(tmp_path):
 
 @pytest.mark.slow
 def test_bench_gpu_script_dry_run_on_the_cpu(tmp_path):
-    """BENCH_GPU_ARCH=cpu runs the GPU check's five stages on the CPU (quick benchmarks): the plumbing a GPU
-    machine depends on (stages, time limits, one report per stage, the files that come back)."""
-    env = dict(os.environ, BENCH_GPU_ARCH="cpu", PYTHON=sys.executable, TAICHI_BONE_COMMIT="dry-run")
+    """BENCH_GPU_ARCH=cpu runs the GPU check's five stages on the CPU: the plumbing a GPU machine depends on
+    (stages, time limits, one report per stage, the files that come back). Each stage runs the kernel group
+    only; every group's quick run is the test above."""
+    env = dict(os.environ, BENCH_GPU_ARCH="cpu", BENCH_GPU_ONLY="kernel", PYTHON=sys.executable,
+               TAICHI_BONE_COMMIT="dry-run")
     r = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "gpu")], capture_output=True, text=True, timeout=600,
                        env=env)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -230,7 +232,8 @@ def test_bench_gpu_script_dry_run_on_the_cpu(tmp_path):
     for stage, prec in (("f64", "f64"), ("f32", "f32"), ("baselines", "f64"), ("e2e", "f64")):
         rep = json.loads((out / stage / "bench.json").read_text())
         assert rep["meta"]["complete"] and rep["meta"]["commit"] == "dry-run"
-        assert {row["precision"] for row in rep["rows"] if row["group"] != "precision"} == {prec}
+        assert {row["group"] for row in rep["rows"]} == {"kernel"}
+        assert {row["precision"] for row in rep["rows"]} == {prec}
 
 
 
