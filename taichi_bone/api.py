@@ -14,7 +14,6 @@ called first with other settings; it is never left at Taichi's own float32 defau
 """
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -114,8 +113,8 @@ class RunResult:
 
     Attributes:
         summary: the run's ``summary.json`` content (loss figures, preset and caveat, timings).
-        dataset: the ``result.nc`` content as an :class:`xarray.Dataset` (dimensions ``member``, ``time``,
-            ``y``, ``z``; see the README's Results section), loaded into memory.
+        dataset: ``result.nc`` as ``xarray.open_dataset`` gives it, loaded into memory (dimensions ``time``,
+            ``member``, ``y``, ``z``, each with its coordinate; docs/results.md).
         out: the folder with the result files, or ``None`` for a run kept in memory only.
     """
 
@@ -137,7 +136,8 @@ class RunResult:
     @property
     def times_years(self) -> np.ndarray:
         """Snapshot times (years)."""
-        return np.asarray(self.dataset["time_day"]) / DAYS_PER_YEAR
+        from .results import time_days
+        return time_days(self.dataset) / DAYS_PER_YEAR
 
     def __repr__(self) -> str:
         loss = np.atleast_1d(self.loss)
@@ -181,7 +181,7 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
     import xarray as xr
 
     from . import runtime
-    from .case import run_case
+    from .case import run_case, saved_config
     if isinstance(scenario, (str, Path)) and str(scenario).endswith(".toml") and config is None:
         config, scenario = scenario, None   # a case file given as the scenario, as on the command line
     cfg = configure(config, set, duration_years=years, spacing_mm=spacing_mm, fbm_cap=fbm_cap, **run_options)
@@ -191,15 +191,14 @@ def run(scenario=None, *, config=None, set=None, params=None, scan=None, years: 
     members = _members(cfg, params)
     if pictures and out is None:
         raise BadInput("pictures=True needs an output folder: pass out='results/NAME'")
-    saved = dataclasses.replace(cfg, params=members[0], scenario=scen.to_dict()).to_toml()
 
     def _run(folder: Path) -> RunResult:
+        saved = saved_config(cfg, scen, folder, info.to_dict(), params=members[0])
         summary = run_case(section, members if len(members) > 1 else members[0], scen, folder, labels=labels,
                            fbm_cap=fbm_cap_of(cfg), progress=progress, dumps=pictures, config_toml=saved,
                            runtime_info=info.to_dict(), resume=resume, overwrite=overwrite)
-        with xr.open_dataset(folder / "result.nc") as ds:
-            # the model-frame coordinates as the dimensions' indexes, so that plots and .sel work in mm and days
-            ds = ds.load().assign_coords(time=ds["time_day"], y=ds["y_mm"], z=ds["z_mm"])
+        with xr.open_dataset(folder / "result.nc") as ds:   # the saved file's Dataset, as xarray opens it
+            ds = ds.load()
         return RunResult(summary=summary, dataset=ds, out=None if out is None else folder)
 
     if out is not None:

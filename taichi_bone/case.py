@@ -76,6 +76,8 @@ def _open_for_resume(nc_path: Path, notify: Callable[[str], None]):
     from . import results
     try:
         res = results.open_result(nc_path)
+        if res.layout != results.LAYOUT:
+            raise results.earlier_layout(nc_path)
         return res, (res.last_state(as_nodes=True) if res.n_times else None)   # the last interval's checksums
     except results.DamagedResult as e:
         damaged = nc_path.with_name(f"{nc_path.stem}.damaged{nc_path.suffix}")
@@ -164,7 +166,9 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
     if resume:
         writer = results.ResultWriter.resume(nc_path)
     else:
-        writer = results.ResultWriter(nc_path, section, members=member_vars, attrs=attrs)
+        stored = Section(fbm=section.fbm, spacing_mm=section.spacing_mm, y0_mm=section.y0_mm, z0_mm=section.z0_mm,
+                         meta=outdir.portable_meta(section.meta, out))
+        writer = results.ResultWriter(nc_path, stored, members=member_vars, attrs=attrs, labels=sim.labels)
         writer.set_static({"fbm0": section.scatter(sim.fbm0),
                            "psi0_micro_GPa": section.scatter(sim.psi0[0]["micro"]),
                            "psi0_tissue_GPa": section.scatter(sim.psi0[0]["tissue"])})
@@ -220,7 +224,7 @@ def _write_summary(out: Path, sim, scenario, res, section, rec, wall: float, gif
                "scheme": members[0].numerics.scheme, "rtol": members[0].numerics.rtol,
                "wall_s": wall, "first_launch_s_incl_compile": rec.compile_s if rec else None,
                "substeps": rec.n_substeps if rec else None, "rve_steps": rec.rve_steps if rec else None,
-               "result": str(out / "result.nc"), "gif": str(gif) if gif else None}
+               "result": "result.nc", "gif": outdir.portable_path(gif, out) if gif else None}
     if resumed_from_day is not None:
         summary["resumed_from_day"] = resumed_from_day   # wall_s, substeps and rve_steps count the resumed part
     yearly = [i for i, t in enumerate(res.times) if abs(t - DAYS_PER_YEAR) < 1e-6]
@@ -228,6 +232,23 @@ def _write_summary(out: Path, sim, scenario, res, section, rec, wall: float, gif
         summary["relative_area_change_first_year"] = rel[:, yearly[0]].tolist()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def saved_config(cfg, scenario: Scenario, out, runtime_info: Mapping | None, params: ModelParams | None = None) -> str:
+    """The ``config.toml`` a result keeps, which reruns it: the resolved parameters, the explicit scenario table,
+    the thread count asked for (``--threads``, the configuration or the environment; 0: all cores, and the
+    provenance records how many ran), a scan file relative to the result folder, and no output folder of this
+    machine (a rerun writes where its own ``--out`` says)."""
+    import dataclasses
+
+    from .config import RunOptions
+    from .scan import PRESETS
+    rt = dict(runtime_info or {})
+    run = dataclasses.replace(cfg.run, out=RunOptions().out, resume=False,
+                              threads=int(rt.get("threads") or cfg.run.threads))
+    if run.scan not in PRESETS and Path(run.scan).exists():
+        run = dataclasses.replace(run, scan=outdir.portable_path(run.scan, out))
+    return dataclasses.replace(cfg, params=params or cfg.params, scenario=scenario.to_dict(), run=run).to_toml()
 
 
 def preset_banner(members: Sequence[ModelParams]) -> str:

@@ -106,22 +106,18 @@ def cmd_run(args):
 
 def _run_resolved(args, cfg, scenario_file, dumps: bool) -> int:
     """The run command once its configuration is resolved."""
-    import dataclasses
 
     rt = _init(args, cfg)
     from . import scenarios
-    from .case import preset_banner, run_case
+    from .case import preset_banner, run_case, saved_config
     scen = scenarios.load_scenario(scenario_file) if scenario_file else _scenario(cfg)
     section = _section_from(cfg)
     out = Path(args.out) if args.out else Path(cfg.run.out) / scen.name
-    # what is saved with the result reruns it: the resolved parameters plus the explicit scenario table
-    saved = dataclasses.replace(cfg, scenario=scen.to_dict(),
-                                run=dataclasses.replace(cfg.run, out=str(out), resume=False))
     _say(args, preset_banner([cfg.params]))
     _say(args, f"{scen.name}: {scen.description}; {section.mask.sum()} RVEs at {section.spacing_mm} mm; "
                f"stimulus {cfg.params.stimulus.kind}; {'resuming' if cfg.run.resume else 'writing'} {out}/")
     summary = run_case(section, cfg.params, scen, out, progress=not args.quiet,
-                       dumps=dumps, config_toml=saved.to_toml(),
+                       dumps=dumps, config_toml=saved_config(cfg, scen, out, rt.to_dict()),
                        resume=cfg.run.resume, overwrite=args.overwrite, fbm_cap=_cap(cfg),
                        runtime_info=rt.to_dict(), notify=lambda msg: _say(args, msg))
     if summary.get("already_finished"):
@@ -394,6 +390,19 @@ def cmd_view(args):
     return 0
 
 
+def cmd_upgrade(args):
+    from .results import upgrade
+    kept = upgrade(args.result)
+    _say(args, f"{args.result} is now in the current results layout; the original is kept as {kept.name}")
+    return 0
+
+
+def cmd_export(args):
+    from .results import export_member
+    _say(args, f"wrote member {args.member} of {args.result} to {export_member(args.result, args.member, args.out)}")
+    return 0
+
+
 def cmd_verify(args):
     _init(args)
     from . import verify
@@ -555,6 +564,15 @@ def build_parser() -> argparse.ArgumentParser:
                               "writes pictures when there is no display.")
     p.add_argument("result")
     p.add_argument("--out", default=None, help="where to write pictures without a display")
+
+    p = add("upgrade", cmd_upgrade, "Rewrite a result file written by an earlier taichi-bone in the current "
+                                    "results layout (the original is kept beside it).")
+    p.add_argument("result")
+
+    p = add("export", cmd_export, "Write one ensemble member of a result file as a single-member result file.")
+    p.add_argument("result")
+    p.add_argument("--member", required=True, help="the member's label or index")
+    p.add_argument("--out", required=True, help="the new .nc file")
 
     add("verify", cmd_verify, "Kernel integrators against the SciPy Radau reference: error table.")
 

@@ -290,6 +290,13 @@ def _read_file(file) -> dict:
         raise BadInput(f"configuration file {str(p)!r} is not UTF-8 text; save it as UTF-8") from None
 
 
+def case_relative(path: str, folder: Path) -> str:
+    """A file named in a case or study file: relative paths are relative to that file's ``folder`` (a result's
+    ``config.toml`` names its scan so), or to the working directory where only that one holds the file."""
+    p = Path(path)
+    return str(folder / p) if not p.is_absolute() and (folder / p).exists() else path
+
+
 def resolve(file=None, sets=(), *, text: str | None = None) -> ResolvedConfig:
     """Resolve a configuration: preset defaults < case file < ``--set`` overrides.
 
@@ -309,6 +316,9 @@ def resolve(file=None, sets=(), *, text: str | None = None) -> ResolvedConfig:
         raise BadInput("give either a configuration file or TOML text, not both")
     doc = tomllib.loads(text) if text is not None else (_read_file(file) if file is not None else {})
     file_layer = _normalise(doc, "the configuration file")
+    scan = file_layer.get("run", {}).get("scan")
+    if file is not None and isinstance(scan, str):
+        file_layer["run"]["scan"] = case_relative(scan, Path(file).parent)
     set_layer: dict[str, dict] = {}
     for item in sets:
         section, key, value = parse_set(item)
@@ -340,7 +350,7 @@ _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def _key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else json.dumps(k, ensure_ascii=False)
+    return k if _BARE_KEY.match(k) else json.dumps(k)
 
 
 def _value(v: Any) -> str:
@@ -356,7 +366,7 @@ def _value(v: Any) -> str:
         r = repr(v)
         return r if any(c in r for c in ".eEn") else r + ".0"
     if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # JSON escapes are valid TOML basic-string escapes
+        return json.dumps(v)  # ASCII: JSON's \u escapes are valid TOML escapes, and results attributes stay ASCII
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_value(x) for x in v) + "]"
     if isinstance(v, dict):

@@ -247,3 +247,25 @@ def check_same(stored: Mapping | None, current: Mapping, *, out_dir, what: str =
         raise BadInput(f"cannot resume the {what} in {str(out_dir)!r}: it was made from different inputs "
                        f"({'; '.join(diff[:3])}{more}); rerun with the same inputs, or with --overwrite, "
                        "or choose another --out")
+
+
+def portable_path(path, folder) -> str:
+    """``path`` as a result records it: a file of the installed package as ``taichi_bone/...``, anything else
+    relative to ``folder`` (the result folder), so that no result names a folder of the user's machine."""
+    p = Path(path).resolve()
+    package = Path(__file__).resolve().parent
+    if p.is_relative_to(package):
+        return f"{package.name}/{p.relative_to(package).as_posix()}"
+    return Path(os.path.relpath(p, Path(folder).resolve())).as_posix()
+
+
+def portable_meta(meta: Mapping, folder) -> dict:
+    """A section's metadata with every absolute ``source`` path made :func:`portable_path`."""
+    out = {}
+    for k, v in meta.items():
+        if isinstance(v, Mapping):
+            v = portable_meta(v, folder)
+        elif k == "source" and isinstance(v, str) and Path(v).is_absolute():
+            v = portable_path(v, folder)
+        out[k] = v
+    return out

@@ -7,28 +7,32 @@ still on their way), so an interrupted run keeps every finished interval and :me
 continues after the last one. A small CSV of the per-member series (bone area, loads, PTH, ...) grows next to the
 file at the same time.
 
-Schema (CF-1.8; every float variable float64 with ``units`` and ``long_name``):
+Layout (CF-1.8, checked by a CF checker, VTK's reader and xarray in the tests; docs/results.md):
 
-* dimensions ``member`` (K ensemble members), ``time`` (unlimited), ``y`` (ny), ``z`` (nz);
-* coordinates ``member(member)``, ``time_day(time)``, ``y_mm(y)``, ``z_mm(z)`` (model frame: y
-  antero-posterior, +y anterior; z medio-lateral, +z lateral; docs/model.md §1);
-* snapshot grids ``(member, time, y, z)``, NaN outside the section: see :data:`FIELDS`;
-* snapshot series ``(member, time)``: see :data:`SERIES`;
-* static ``mask(y, z)`` int8, ``fbm_initial(y, z)`` and the per-member parameters ``(member,)`` the caller
-  gives (for instance ``PTH_pM``, ``kappa``, ``lambda``, ``dt_mech_day``);
+* dimensions ``time`` (unlimited), ``member`` (K ensemble members), ``y`` (ny), ``z`` (nz), ``label_length``;
+* coordinate variables ``time(time)`` (days since the scenario's day 0, written ``0000-01-01`` in the
+  ``365_day`` calendar, so a date's year is the simulated year), ``member(member)`` (index), ``y(y)`` and
+  ``z(z)`` (mm, model frame: y antero-posterior, +y anterior; z medio-lateral, +z lateral; docs/model.md §1),
+  and the auxiliary label coordinate ``member_label(member, label_length)``;
+* snapshot grids ``(time, member, y, z)``, NaN outside the section (time first: VTK's reader, and so
+  ParaView, takes only a leading time dimension as time): see :data:`FIELDS`;
+* snapshot series ``(time, member)``: see :data:`SERIES`;
+* static ``mask(y, z)`` int8, ``fbm_initial(y, z)`` and the per-member parameters ``param_<name>(member)``;
 * global attributes: whatever the caller passes (``preset``, ``preset_note``, ``config_toml``,
-  ``scenario_json``, ``params_json``, ``provenance``, ``arch``, ``precision``, ``title``; dicts are stored
-  as JSON), plus ``Conventions = 'CF-1.8'``, the section geometry and the creation date.
+  ``scenario_json``, ``params_json``, ``provenance_json``, ...; dicts are stored as JSON), plus
+  ``Conventions = 'CF-1.8'``, :data:`LAYOUT`, the section geometry and the creation date. Every text attribute
+  is ASCII (netCDF ``char``), which every client reads.
 
-A snapshot counts as written once its ``time_day`` is: the writer flushes the fields and the series first,
-then stores ``time_day`` and syncs again. Readers ignore trailing records whose ``time_day`` is still the NaN
-fill, so a crash or a full disk mid-write costs at most the interval in flight.
+A snapshot counts as written once its time is: the writer stores the fields and the series first, syncs, then
+stores the time and syncs again. A time still at netCDF's default fill marks a record a crash left behind, so
+readers ignore it; a crash or a full disk mid-write costs at most the interval in flight.
 
 Snapshot variables are stored uncompressed with HDF5's Fletcher-32 checksum, one chunk per member, time and
 field: compression halved the file but cost more than the kernels at fine grids (``docs/benchmarks.md``),
 and the checksums let a reader tell a file cut short by a crash (:class:`DamagedResult`) from a good one;
 :func:`salvage` then copies the intact snapshots into a new file. ``nccopy -d 1 -s`` compresses a finished
-file losslessly.
+file losslessly. Files written in the earlier layout (:data:`LAYOUT` 1: ``time_day``, ``y_mm``, ``z_mm``
+and member-first grids) are read as they are; :func:`upgrade` rewrites one in this layout.
 
 This module depends only on NumPy, netCDF4, :mod:`taichi_bone.section` and :mod:`taichi_bone.outdir` (the
 bottom layer of the layering in docs/CONTRIBUTING.md).
@@ -44,7 +48,7 @@ import json
 import math
 import os
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -55,12 +59,30 @@ from .errors import BadInput
 from .fields import FIELDS, SERIES
 from .outdir import write_error
 from .section import Section
+from .units import udunits
 
-__all__ = ["FIELDS", "SERIES", "LastState", "Result", "ResultWriter", "DamagedResult", "csv_path_for",
-           "guess_units", "open_result", "salvage"]
+__all__ = ["FIELDS", "SERIES", "LAYOUT", "LastState", "Result", "ResultWriter", "DamagedResult", "ascii_text",
+           "csv_path_for", "export_member", "guess_units", "open_result", "salvage", "time_days",
+           "upgrade"]
 
 #: Storage of the snapshot variables: uncompressed, checksummed (see the module docstring for why).
 SNAPSHOT_STORAGE = {"zlib": False, "fletcher32": True}
+
+#: the layout this module writes, stored as the global attribute ``taichi_bone_layout`` (1: the earlier layout,
+#: which has no such attribute)
+LAYOUT = 2
+#: the time coordinate: days since the scenario's day 0; 365-day years, so a date's year is the simulated year
+TIME_UNITS, CALENDAR = "days since 0000-01-01 00:00:00", "365_day"
+#: what a time not yet written reads as (netCDF's default fill: a coordinate variable has no _FillValue)
+_TIME_FILL = float(netCDF4.default_fillvals["f8"])
+#: the longest member label stored (longer ones are cut in the file; the labels_json attribute keeps them whole)
+LABEL_LENGTH = 64
+
+#: characters of the package's texts that have a plain ASCII spelling (text attributes are ASCII, see above)
+_ASCII = {"§": "Sec. ", "µ": "u", "μ": "mu", "²": "2", "³": "3", "°": " deg", "–": "-", "—": "-", "‘": "'",
+          "’": "'", "“": '"', "”": '"', "×": "x", "±": "+/-", "≤": "<=", "≥": ">=", "→": "->", "·": " ",
+          "…": "...", "κ": "kappa", "λ": "lambda", "χ": "chi", "ψ": "psi", "Ψ": "Psi", "ε": "eps", "β": "beta",
+          "Δ": "Delta"}
 
 _SUFFIX_UNITS = (("_pM_per_day", "pM/day"), ("_per_pM", "1/pM"), ("_per_day", "1/day"), ("_per_m", "1/m"),
                  ("_pM", "pM"), ("_day", "day"), ("_GPa", "GPa"), ("_mm2", "mm2"), ("_mm", "mm"), ("_N", "N"),
@@ -113,22 +135,39 @@ def _room_for(folder: Path, nbytes: int) -> tuple[bool, int]:
     return free >= nbytes, free
 
 
+def ascii_text(text: str) -> str:
+    """``text`` in ASCII: the package's symbols spelled out (``§`` -> ``Sec.``), anything else ``\\x``-escaped.
+
+    netCDF stores a non-ASCII text attribute as a ``string``, which Octave and MATLAB's ``ncinfo`` cannot read.
+    """
+    return "".join(_ASCII.get(c, c) for c in text).encode("ascii", "backslashreplace").decode("ascii")
+
+
 def _attr_value(v: Any) -> Any:
     if isinstance(v, (dict, list, tuple)):
-        return json.dumps(v, default=_json_default)
+        return json.dumps(v, default=_json_default)     # ASCII: JSON escapes what is not
     if isinstance(v, bool):
         return int(v)
     if v is None:
         return ""
-    if isinstance(v, (str, int, float, np.integer, np.floating)):
+    if isinstance(v, str):
+        return ascii_text(v)
+    if isinstance(v, (int, float, np.integer, np.floating)):
         return v
-    return str(v)
+    return ascii_text(str(v))
 
 
 def _json_default(o):
     if hasattr(o, "tolist"):
         return o.tolist()
     return str(o)
+
+
+def earlier_layout(path) -> BadInput:
+    """The one sentence for resuming a file of the earlier results layout."""
+    return BadInput(f"cannot resume: {str(path)!r} was written in the earlier results layout; "
+                    f"`taichi-bone upgrade {path}` rewrites it in the current one (keeping the original), "
+                    "then --resume continues it")
 
 
 class ResultWriter:
@@ -141,15 +180,17 @@ class ResultWriter:
             ``(member,)`` variables; K is their common length.
         attrs: global attributes (dicts and lists are stored as JSON text).
         n_members: K when ``members`` is empty (default 1).
+        labels: one label per member (default ``member0``, ``member1``, ...), the ``member_label`` coordinate.
         extra_fields, extra_series: more snapshot variables ``{name: (units, long_name)}``.
         write_csv: also grow the series CSV (:func:`csv_path_for`).
     """
 
     def __init__(self, path, section: Section, members: Mapping[str, Any] | None = None,
                  attrs: Mapping[str, Any] | None = None, *, n_members: int | None = None,
+                 labels: Sequence[str] | None = None,
                  extra_fields: Mapping[str, tuple[str, str]] | None = None,
                  extra_series: Mapping[str, tuple[str, str]] | None = None, write_csv: bool = True,
-                 _open: netCDF4.Dataset | None = None):
+                 _open: netCDF4.Dataset | None = None, _schema: tuple[dict, dict] | None = None):
         self.path = Path(path)
         self.section = section
         self._inside = np.flatnonzero(section.mask)   # once: Section.mask is a property over the whole grid
@@ -175,15 +216,21 @@ class ResultWriter:
         k = sizes.pop() if sizes else (n_members or 1)
         if n_members is not None and n_members != k:
             raise BadInput(f"n_members = {n_members} but the member parameters have length {k}")
-        self.fields = {**FIELDS, **dict(extra_fields or {})}
-        self.series = {**SERIES, **dict(extra_series or {})}
+        if _schema is not None:   # upgrade: exactly the variables of the file it copies
+            self.fields, self.series = _schema
+        else:
+            self.fields = {**FIELDS, **dict(extra_fields or {})}
+            self.series = {**SERIES, **dict(extra_series or {})}
         self.n_members = int(k)
+        labels = [f"member{m}" for m in range(k)] if labels is None else [str(lab) for lab in labels]
+        if len(labels) != k:
+            raise BadInput(f"{len(labels)} labels for {k} members; give one label per member")
         with _chunks_written_through():       # the file and its variables
-            self._create(section, vals, dict(attrs or {}))
+            self._create(section, vals, dict(attrs or {}), labels)
         self._n = 0
         self._last_time = -math.inf
 
-    def _create(self, section: Section, members: dict, attrs: dict) -> None:
+    def _create(self, section: Section, members: dict, attrs: dict, labels: list[str]) -> None:
         """Create the file with its schema, and the series CSV with its header."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -193,7 +240,7 @@ class ResultWriter:
         ds.set_auto_mask(False)
         self._ds = ds
         try:
-            self._define(ds, section, members, attrs)
+            self._define(ds, section, members, attrs, labels)
             ds.sync()
             if self.csv_path is not None:
                 with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
@@ -207,51 +254,57 @@ class ResultWriter:
             raise
 
     # -- schema -----------------------------------------------------------------------------------------
-    def _define(self, ds, section: Section, members: dict, attrs: dict) -> None:
+    def _define(self, ds, section: Section, members: dict, attrs: dict, labels: list[str]) -> None:
         ny, nz = section.shape
         k = self.n_members
-        ds.createDimension("member", k)
         ds.createDimension("time", None)
+        ds.createDimension("member", k)
         ds.createDimension("y", ny)
         ds.createDimension("z", nz)
+        ds.createDimension("label_length", LABEL_LENGTH)
+        v = ds.createVariable("time", "f8", ("time",), fletcher32=True)
+        v.units, v.calendar, v.standard_name, v.axis = TIME_UNITS, CALENDAR, "time", "T"
+        v.long_name = "simulated time since the start of the scenario (day 0)"
         v = ds.createVariable("member", "i4", ("member",))
         v.long_name = "ensemble member index"
         v[:] = np.arange(k, dtype=np.int32)
-        v = ds.createVariable("time_day", "f8", ("time",), fill_value=np.nan, fletcher32=True)
-        v.units, v.long_name, v.axis = "day", "simulated time since the start of the scenario", "T"
+        v = ds.createVariable("member_label", "S1", ("member", "label_length"))
+        v.long_name = "ensemble member label"
+        v[:] = netCDF4.stringtochar(np.array([ascii_text(lab)[:LABEL_LENGTH] for lab in labels],
+                                             dtype=f"S{LABEL_LENGTH}"))
+        v._Encoding = "ascii"    # xarray decodes the characters into str labels
         y = section.y0_mm + section.spacing_mm * np.arange(ny)
         z = section.z0_mm + section.spacing_mm * np.arange(nz)
-        for name, axis, vals, ln in (("y_mm", "y", y, "antero-posterior coordinate y (+ anterior), model frame"),
-                                     ("z_mm", "z", z, "medio-lateral coordinate z (+ lateral), model frame")):
-            v = ds.createVariable(name, "f8", (axis,))
-            v.units, v.long_name, v.axis = "mm", ln, axis.upper()
+        # no CF axis: both lie in the section's plane, neither is vertical nor geographic (docs/results.md)
+        for name, vals, ln in (("y", y, "antero-posterior coordinate y (+ anterior), model frame"),
+                               ("z", z, "medio-lateral coordinate z (+ lateral), model frame")):
+            v = ds.createVariable(name, "f8", (name,))
+            v.units, v.long_name = "mm", ln
             v[:] = vals
         v = ds.createVariable("mask", "i1", ("y", "z"))
         v.long_name = "1 inside the sub-periosteal section, 0 outside"
         v.flag_values, v.flag_meanings = np.array([0, 1], dtype=np.int8), "outside inside"
-        v.coordinates = "y_mm z_mm"
         v[:] = section.mask.astype(np.int8)
         v = ds.createVariable("fbm_initial", "f8", ("y", "z"), fill_value=np.nan)
-        v.units, v.long_name, v.coordinates = "1", "initial bone matrix volume fraction (the input section)", \
-            "y_mm z_mm"
+        v.units, v.long_name = "1", "initial bone matrix volume fraction (the input section)"
         v[:] = np.asarray(section.fbm, dtype=np.float64)
         for name, (arr, units) in members.items():
             dtype = "i8" if arr.dtype.kind in "iu" else "f8"
             v = ds.createVariable(f"param_{name}", dtype, ("member",))
-            v.units, v.long_name = units, f"per-member parameter {name}"
-            v.parameter_name = name
+            v.units, v.long_name = udunits(units), f"per-member parameter {name}"
+            v.parameter_name, v.coordinates = name, "member_label"
             v[:] = arr.astype(np.float64 if dtype == "f8" else np.int64)
-        ny_, nz_ = section.shape
         for name, (units, ln) in self.fields.items():
-            v = ds.createVariable(name, "f8", ("member", "time", "y", "z"), fill_value=np.nan,
-                                  chunksizes=(1, 1, ny_, nz_), **SNAPSHOT_STORAGE)
-            v.units, v.long_name, v.coordinates = units, ln, "time_day y_mm z_mm"
+            v = ds.createVariable(name, "f8", ("time", "member", "y", "z"), fill_value=np.nan,
+                                  chunksizes=(1, 1, ny, nz), **SNAPSHOT_STORAGE)
+            v.units, v.long_name, v.coordinates = udunits(units), ascii_text(ln), "member_label"
         for name, (units, ln) in self.series.items():
-            v = ds.createVariable(name, "f8", ("member", "time"), fill_value=np.nan, chunksizes=(k, 64),
+            v = ds.createVariable(name, "f8", ("time", "member"), fill_value=np.nan, chunksizes=(64, k),
                                   fletcher32=True)
-            v.units, v.long_name, v.coordinates = units, ln, "time_day"
+            v.units, v.long_name, v.coordinates = udunits(units), ascii_text(ln), "member_label"
         ds.setncatts({str(a): _attr_value(b) for a, b in attrs.items()})
         ds.Conventions = "CF-1.8"
+        ds.taichi_bone_layout = np.int32(LAYOUT)
         if "title" not in attrs:
             ds.title = "taichi-bone femur mid-shaft remodelling run (Lerebours et al. 2016)"
         ds.history = f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} created by taichi-bone"
@@ -266,7 +319,7 @@ class ResultWriter:
         self.fields = {n: (ds[n].units, ds[n].long_name) for n in ds.field_names.split()}
         self.series = {n: (ds[n].units, ds[n].long_name) for n in ds.series_names.split()}
         self.n_members = len(ds.dimensions["member"])
-        t = _arr(ds["time_day"]).astype(np.float64)
+        t = _arr(ds["time"]).astype(np.float64)
         n = _n_complete(t)
         self._n = n
         self._last_time = float(t[n - 1]) if n else -math.inf
@@ -274,10 +327,10 @@ class ResultWriter:
             with open(self.csv_path, "w", newline="", encoding="utf-8") as f:
                 w = csv.writer(f)
                 w.writerow(self._csv_header())
-                data = {s: np.asarray(ds[s][:, :n], dtype=np.float64) for s in self.series}
+                data = {s: np.asarray(ds[s][:n, :], dtype=np.float64) for s in self.series}
                 for i in range(n):
                     for m in range(self.n_members):
-                        w.writerow(self._csv_row(t[i], m, {s: data[s][m, i] for s in self.series}))
+                        w.writerow(self._csv_row(t[i], m, {s: data[s][i, m] for s in self.series}))
 
     # -- writing ----------------------------------------------------------------------------------------
     @property
@@ -368,11 +421,11 @@ class ResultWriter:
                 vals.setdefault(name, np.full(k, np.nan))
         try:
             for name, a in fields.items():
-                ds[name][:, i, :, :] = self._grid(name, a)
+                ds[name][i, :, :, :] = self._grid(name, a)
             for name, a in vals.items():
-                ds[name][:, i] = a
+                ds[name][i, :] = a
             ds.sync()             # the data on disk before the time that marks it complete
-            ds["time_day"][i] = t
+            ds["time"][i] = t
             _sync(ds, self.path)
             if self.csv_path is not None:
                 with open(self.csv_path, "a", newline="", encoding="utf-8") as f:
@@ -431,8 +484,10 @@ class ResultWriter:
             var = f"static_{name}"
             if var not in ds.variables:
                 v = ds.createVariable(var, "f8", dims, fill_value=np.nan, zlib=True, complevel=4)
-                v.units = (units or {}).get(name, guess_units(name))
-                v.long_name, v.coordinates, v.static_name = f"time-independent field {name}", "y_mm z_mm", name
+                v.units = udunits((units or {}).get(name, guess_units(name)))
+                v.long_name, v.static_name = f"time-independent field {name}", name
+                if "member" in dims:
+                    v.coordinates = "member_label"
             elif ds[var].dimensions != dims:
                 raise BadInput(f"static field {name!r} was stored on {ds[var].dimensions}, now given on {dims}")
             ds[var][...] = g
@@ -463,6 +518,9 @@ class ResultWriter:
         if "field_names" not in ds.ncattrs():
             ds.close()
             raise BadInput(f"cannot resume: {str(p)!r} is not a taichi-bone result file")
+        if _layout(ds).version != LAYOUT:
+            ds.close()
+            raise earlier_layout(p)
         return cls(p, _section_from(ds), write_csv=write_csv, _open=ds)
 
     def _to_disk(self) -> None:
@@ -562,8 +620,9 @@ def _damage(path: Path, exc: Exception) -> DamagedResult | None:
 
 def _intact_count(ds) -> int:
     """Leading snapshots whose time, fields and series all read back (checksums pass) with increasing times."""
+    lay = _layout(ds)
     try:
-        t = _arr(ds["time_day"]).astype(np.float64)
+        t = _arr(ds[lay.time]).astype(np.float64)
     except (RuntimeError, OSError):
         return 0
     names = ds.field_names.split() + ds.series_names.split()
@@ -573,7 +632,7 @@ def _intact_count(ds) -> int:
             return i
         try:
             for name in names:
-                ds[name][:, i]
+                ds[name][lay.at(i, slice(None))]
         except (RuntimeError, OSError, IndexError):
             return i
         last = t[i]
@@ -586,6 +645,8 @@ def _copy(src, dest: Path, n: int) -> None:
     dst = netCDF4.Dataset(tmp, "w", format="NETCDF4")
     try:
         dst.set_auto_mask(False)
+        for ds in (src, dst):       # the member labels' characters as stored, not decoded into strings
+            ds.set_auto_chartostring(False)
         for name, dim in src.dimensions.items():
             dst.createDimension(name, None if dim.isunlimited() else len(dim))
         for name, v in src.variables.items():
@@ -651,10 +712,134 @@ def salvage(path, dest) -> int:
     return n
 
 
+def time_days(ds) -> np.ndarray:
+    """The snapshot times of a result file opened with xarray (day since the scenario's day 0), whether xarray
+    decoded them into dates (its default) or not."""
+    t = np.asarray(ds["time"].values)
+    if t.dtype.kind == "O":
+        import cftime
+        return np.asarray(cftime.date2num(list(t), TIME_UNITS, CALENDAR), dtype=np.float64)
+    return t.astype(np.float64)
+
+
+def export_member(path, member, dest) -> Path:
+    """Write one ensemble member of a result file as a single-member result file (same layout and attributes),
+    for readers that take one section per file.
+
+    Args:
+        path: the result file. member: the member's label or index. dest: the new file (not replaced).
+
+    Returns:
+        ``dest``.
+    """
+    import xarray as xr
+    path, dest = Path(path), Path(dest)
+    if dest.exists():
+        raise BadInput(f"{str(dest)!r} exists; choose another file or remove it first")
+    res = Result(path)
+    if res.layout != LAYOUT:
+        raise BadInput(f"{str(path)!r} is in the earlier results layout; `taichi-bone upgrade {path}` first")
+    labels = [str(lab) for lab in res.attrs.get("labels_json") or range(res.n_members)]
+    key = str(member)
+    if key in labels:
+        m = labels.index(key)
+    elif key.isdigit() and int(key) < res.n_members:
+        m = int(key)
+    else:
+        raise BadInput(f"no member {member!r} in {path.name}; its members are {', '.join(labels)} "
+                       f"(or an index 0-{res.n_members - 1})")
+    with xr.open_dataset(path, decode_times=False) as ds:
+        one = ds.isel(member=[m]).load()
+    one.attrs["labels_json"] = json.dumps([labels[m]])
+    encoding = {name: {"_FillValue": None} for name in ("time", "member", "y", "z", "mask")}
+    encoding["member_label"] = {"dtype": "S1"}
+    one.to_netcdf(dest, encoding=encoding)
+    return dest
+
+
+#: global attributes the writer sets itself (not copied by :func:`upgrade`)
+_WRITER_ATTRS = ("Conventions", "history", "spacing_mm", "y0_mm", "z0_mm", "section_meta_json", "field_names",
+                 "series_names", "taichi_bone_layout")
+
+
+def upgrade(path) -> Path:
+    """Rewrite a result file of the earlier layout in the current one (:data:`LAYOUT`), in place.
+
+    The original is kept beside it as ``<name>.layout1.nc``; every snapshot, parameter, static field and attribute
+    is copied, the units in UDUNITS spelling. ``view``, the API and ``--resume`` then take the file as new.
+
+    Returns:
+        The path of the kept original.
+
+    Raises:
+        BadInput: the file is not a result, is damaged, or is in the current layout already.
+    """
+    path = Path(path)
+    old = Result(path)
+    if old.layout == LAYOUT:
+        raise BadInput(f"{str(path)!r} is in the current results layout already; nothing to upgrade")
+    kept = path.with_name(f"{path.stem}.layout{old.layout}{path.suffix}")
+    if kept.exists():
+        raise BadInput(f"{str(kept)!r} exists; move it away to upgrade {path.name} again")
+    with old._dataset() as ds:
+        members = {ds[v].parameter_name: (_arr(ds[v]), ds[v].units) for v in ds.variables if v.startswith("param_")}
+        attrs = {a: ds.getncattr(a) for a in ds.ncattrs() if a not in _WRITER_ATTRS}
+        schema = ({n: (ds[n].units, ds[n].long_name) for n in old.field_names},
+                  {n: (ds[n].units, ds[n].long_name) for n in old.series_names})
+        static = {ds[v].static_name: (_arr(ds[v]).astype(np.float64), ds[v].units)
+                  for v in ds.variables if v.startswith("static_")}
+        history = getattr(ds, "history", "")
+    labels = old.attrs.get("labels_json") or None
+    tmp = path.with_name(path.name + ".upgrade")
+    writer = ResultWriter(tmp, old.section(), members, attrs, n_members=old.n_members, labels=labels,
+                          write_csv=False, _schema=({n: (udunits(u), ln) for n, (u, ln) in schema[0].items()},
+                                                    {n: (udunits(u), ln) for n, (u, ln) in schema[1].items()}))
+    try:
+        for i, t in enumerate(old.times):
+            writer.append(float(t), {n: old.field(n, i) for n in old.field_names},
+                          {n: old.series(n)[:, i] for n in old.series_names})
+        for name, (a, units) in static.items():
+            writer.set_static({name: a}, {name: units})
+        writer.set_attrs(history=f"{history}\n{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} "
+                                 f"upgraded to results layout {LAYOUT} by taichi-bone")
+    finally:
+        writer.close()
+    os.replace(path, kept)
+    os.replace(tmp, path)
+    return kept
+
+
 def _n_complete(t: np.ndarray) -> int:
-    """Snapshots 0..n-1 are complete: the leading run of finite times."""
-    bad = ~np.isfinite(t)
+    """Snapshots 0..n-1 are complete: the leading run of times written (finite, and not the fill)."""
+    bad = ~(np.isfinite(t) & (t < _TIME_FILL))
     return int(np.argmax(bad)) if bad.any() else int(t.size)
+
+
+class _Layout(NamedTuple):
+    """Where a file keeps its time and coordinates, and the order of a snapshot variable's first two axes."""
+
+    version: int
+    time: str
+    y: str
+    z: str
+    member_first: bool
+
+    def at(self, t, m) -> tuple:
+        """The index of time ``t`` and member ``m`` in this layout's axis order."""
+        return (m, t) if self.member_first else (t, m)
+
+    def read(self, v, t, m) -> np.ndarray:
+        """``v`` at time ``t`` and member ``m`` as float64, the member axis first when both are slices."""
+        a = np.asarray(v[self.at(t, m)], dtype=np.float64)
+        if not self.member_first and isinstance(t, slice) and isinstance(m, slice):
+            a = np.swapaxes(a, 0, 1)
+        return a
+
+
+def _layout(ds) -> _Layout:
+    if "taichi_bone_layout" in ds.ncattrs():
+        return _Layout(int(ds.taichi_bone_layout), "time", "y", "z", False)
+    return _Layout(1, "time_day", "y_mm", "z_mm", True)
 
 
 def _section_from(ds) -> Section:
@@ -687,6 +872,7 @@ class Result:
     Attributes:
         path: the file. times: (nt,) snapshot times (day). y_mm (ny,), z_mm (nz,): model-frame coordinates.
         mask: (ny, nz) bool. attrs: global attributes (``*_json`` and ``provenance`` decoded).
+        layout: the file's results layout (:data:`LAYOUT`, or 1 for a file written before it).
         members: per-member parameters ``{name: (K,) array}``. n_members: K.
         field_names, series_names, static_names: the stored variables.
     """
@@ -698,7 +884,9 @@ class Result:
         with self._dataset() as ds:
             if "field_names" not in ds.ncattrs():
                 raise BadInput(f"{str(self.path)!r} is not a taichi-bone result file (no field_names attribute)")
-            self.y_mm, self.z_mm = _arr(ds["y_mm"]), _arr(ds["z_mm"])
+            self._layout = _layout(ds)
+            self.layout = self._layout.version
+            self.y_mm, self.z_mm = _arr(ds[self._layout.y]), _arr(ds[self._layout.z])
             self.mask = _arr(ds["mask"]).astype(bool)
             self.n_members = len(ds.dimensions["member"])
             self.field_names = ds.field_names.split()
@@ -723,7 +911,7 @@ class Result:
             ds.close()
 
     def _read_changing(self, ds) -> None:
-        t = _arr(ds["time_day"]).astype(np.float64)
+        t = _arr(ds[self._layout.time]).astype(np.float64)
         self.n_times = _n_complete(t)
         self.times = t[: self.n_times]
         self.static_names = ["fbm_initial"] + [ds[v].static_name for v in ds.variables if v.startswith("static_")]
@@ -775,8 +963,8 @@ class Result:
             v = ds[name]
             if isinstance(time_index, (int, np.integer)):
                 i = range(self.n_times)[time_index]  # IndexError past the complete snapshots
-                return np.asarray(v[m, i, :, :], dtype=np.float64)
-            a = np.asarray(v[m, 0:self.n_times, :, :], dtype=np.float64)
+                return self._layout.read(v, i, m)
+            a = self._layout.read(v, slice(0, self.n_times), m)
         if time_index is None:
             return a
         return a[time_index] if member is not None else a[:, time_index]
@@ -793,7 +981,7 @@ class Result:
         """A snapshot series: ``(K, nt)``, or ``(nt,)`` for one member."""
         self._check(name, self.series_names)
         with self._dataset() as ds:
-            a = np.asarray(ds[name][:, 0:self.n_times], dtype=np.float64)
+            a = self._layout.read(ds[name], slice(0, self.n_times), slice(None))
         return a if member is None else a[member]
 
     def last_state(self, as_nodes: bool = False) -> LastState:

@@ -31,3 +31,12 @@ def mm_to_m(x_mm):
 def gpa_to_pa(x_gpa):
     """GPa to Pa."""
     return x_gpa * PA_PER_GPA
+
+
+#: the package's short unit names, as UDUNITS (and so CF) spells them; names not listed are UDUNITS already
+_UDUNITS = {"pM": "pmol/L", "pM/day": "pmol/L/day", "1/pM": "L/pmol", "1/(pM·day)": "L/pmol/day"}
+
+
+def udunits(unit: str) -> str:
+    """A unit as written in results files, which CF readers parse with UDUNITS: ``"pM"`` -> ``"pmol/L"``."""
+    return _UDUNITS.get(unit, unit)

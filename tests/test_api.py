@@ -11,8 +11,8 @@ def test_run_accepts_one_parameter_set_or_a_list(tmp_path):
     both = tb.run("disuse", params=[p, p], spacing_mm=1.6)
     assert isinstance(one.loss, float) and both.loss.shape == (2,)
     np.testing.assert_array_equal(both.loss, [one.loss, one.loss])
-    assert one.dataset["fbm"].dims == ("member", "time", "y", "z")
-    assert float(one.dataset["time"][-1]) == pytest.approx(365.0)
+    assert one.dataset["fbm"].dims == ("time", "member", "y", "z")
+    assert one.times_years[-1] == pytest.approx(1.0) and one.dataset.indexes["time"][-1].year == 1
     with pytest.raises(tb.BadInput, match="ModelParams"):
         tb.run("disuse", params={"stimulus.kind": "tissue"}, spacing_mm=1.6)
 

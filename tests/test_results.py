@@ -11,6 +11,7 @@ from taichi_bone import results
 from taichi_bone.errors import BadInput
 from taichi_bone.section import Section
 from taichi_bone.section import disk_section as _disk
+from taichi_bone.units import udunits
 
 xr = pytest.importorskip("xarray")
 
@@ -54,25 +55,35 @@ def test_three_intervals_open_with_xarray(tmp_path):
     sec = disk_section()
     path = tmp_path / "results.nc"
     write_run(path, sec, [0.0, 730.0, 1460.0])
+    expected_centre = sec.scatter(snapshot(sec, 2, 730.0)[0]["fbm"][1])[sec.shape[0] // 2, sec.shape[1] // 2]
     with xr.open_dataset(path) as ds:
-        assert dict(ds.sizes) == {"member": 2, "time": 3, "y": sec.shape[0], "z": sec.shape[1]}
+        assert dict(ds.sizes) == {"member": 2, "time": 3, "y": sec.shape[0], "z": sec.shape[1]}  # labels decoded
         for name in results.FIELDS:
-            assert ds[name].dims == ("member", "time", "y", "z")
+            assert ds[name].dims == ("time", "member", "y", "z")
             assert ds[name].dtype == np.float64
-            assert ds[name].attrs["units"] == results.FIELDS[name][0] and ds[name].attrs["long_name"]
+            assert ds[name].attrs["units"] == udunits(results.FIELDS[name][0]) and ds[name].attrs["long_name"]
         for name in results.SERIES:
-            assert ds[name].dims == ("member", "time") and ds[name].attrs["units"] == results.SERIES[name][0]
-        assert ds["fbm"].attrs["units"] == "1" and ds["OCa_pM"].attrs["units"] == "pM"
+            assert ds[name].dims == ("time", "member")
+            assert ds[name].attrs["units"] == udunits(results.SERIES[name][0])
+        assert ds["fbm"].attrs["units"] == "1" and ds["OCa_pM"].attrs["units"] == "pmol/L"
         assert ds["chi_per_day"].attrs["units"] == "1/day" and ds["bone_area_mm2"].attrs["units"] == "mm2"
-        np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0, 1460.0])
-        assert ds["time_day"].attrs["units"] == "day"
-        assert "time_day" in ds.coords and "y_mm" in ds.coords and "z_mm" in ds.coords
+        # every dimension has its coordinate: dates whose year is the simulated year, mm, member labels
+        assert set(ds.indexes) == {"time", "member", "y", "z"}
+        np.testing.assert_array_equal(results.time_days(ds), [0.0, 730.0, 1460.0])
+        assert [t.year for t in ds.indexes["time"]] == [0, 2, 4]
+        assert ds["time"].encoding["units"] == results.TIME_UNITS
+        assert ds["time"].encoding["calendar"] == results.CALENDAR
+        assert ds["member_label"].values.tolist() == ["member0", "member1"]
+        assert ds["y"].attrs["units"] == "mm" and "axis" not in ds["z"].attrs
+        at = ds["fbm"].sel(time="0002").sel(y=0.0, z=0.0, method="nearest").sel(member=1)
+        assert at.shape == (1,) and float(at[0]) == expected_centre
         assert ds["mask"].dtype == np.int8 and ds["mask"].dims == ("y", "z")
         assert int(ds["mask"].sum()) == int(sec.mask.sum())
-        np.testing.assert_allclose(ds["y_mm"].values, sec.coordinates_mm()[0][:, 0])
+        np.testing.assert_allclose(ds["y"].values, sec.coordinates_mm()[0][:, 0])
         np.testing.assert_array_equal(ds["param_PTH_pM"].values, [2.907, 2.954])
-        assert ds["param_PTH_pM"].attrs["units"] == "pM"
+        assert ds["param_PTH_pM"].attrs["units"] == "pmol/L"
         assert ds.attrs["Conventions"] == "CF-1.8" and ds.attrs["preset"] == "paper"
+        assert ds.attrs["taichi_bone_layout"] == results.LAYOUT
         assert "osteoporosis" in ds.attrs["scenario_json"]
         fbm = ds["fbm"].values
         assert np.isnan(fbm[:, :, ~sec.mask]).all() and np.isfinite(fbm[:, :, sec.mask]).all()
@@ -102,7 +113,7 @@ def test_interrupted_run_is_readable_from_another_handle(tmp_path):
     try:
         with xr.open_dataset(path) as ds:  # the writer still holds the file open
             assert ds.sizes["time"] == 2
-            np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
+            np.testing.assert_array_equal(results.time_days(ds), [0.0, 730.0])
         r = results.open_result(path)
         assert r.n_times == 2 and np.isfinite(r.field("fbm", 1)[:, sec.mask]).all()
         w.append(1460.0, *snapshot(sec, 2, 1460.0))  # a reader never blocks the writer
@@ -132,8 +143,8 @@ def test_killed_process_leaves_a_readable_file(tmp_path):
     helper.write_text(src[: src.index("ATTRS =")], encoding="utf-8")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120, cwd=tmp_path)
     with xr.open_dataset(path) as ds:
-        np.testing.assert_array_equal(ds["time_day"].values, [0.0, 730.0])
-        assert np.isfinite(ds["fbm"].values[0, 1][disk_section().mask]).all()
+        np.testing.assert_array_equal(results.time_days(ds), [0.0, 730.0])
+        assert np.isfinite(ds["fbm"].values[1, 0][disk_section().mask]).all()
     rows = read_csv(path)
     assert [r["time_day"] for r in rows] == ["0.0", "730.0"]
 
@@ -171,9 +182,9 @@ def test_incomplete_trailing_record_is_ignored_and_overwritten(tmp_path):
     sec = disk_section()
     path = tmp_path / "results.nc"
     write_run(path, sec, [0.0, 730.0])
-    with netCDF4.Dataset(path, "a") as ds:  # simulate a crash after the fields, before time_day
-        ds["fbm"][:, 2, :, :] = 0.5
-        ds["psi_micro_GPa"][:, 2, :, :] = 7.0
+    with netCDF4.Dataset(path, "a") as ds:  # simulate a crash after the fields, before their time
+        ds["fbm"][2, :, :, :] = 0.5
+        ds["psi_micro_GPa"][2, :, :, :] = 7.0
     with results.open_result(path) as r:
         assert r.n_times == 2 and r.last_state().time_day == 730.0
     with results.ResultWriter.resume(path) as w:
@@ -284,3 +295,38 @@ def test_the_writer_keeps_no_written_chunks_in_memory(tmp_path):
     assert grown < 30, f"the resumed writer's memory grew by {grown:.0f} MB over 24 intervals"
     with results.open_result(tmp_path / "big.nc") as r:
         np.testing.assert_array_equal(r.field("h_day", 48)[0][sec.mask], fbm)
+
+
+def test_export_writes_one_member_as_a_result_file(tmp_path):
+    sec = disk_section()
+    path = tmp_path / "ens.nc"
+    write_run(path, sec, [0.0, 730.0])
+    one = results.export_member(path, "1", tmp_path / "one.nc")
+    a, b = results.open_result(path), results.open_result(one)
+    assert b.n_members == 1 and b.layout == results.LAYOUT
+    np.testing.assert_array_equal(b.field("fbm", member=0), a.field("fbm", member=1))
+    np.testing.assert_array_equal(b.series("PTH_pM", member=0), a.series("PTH_pM", member=1))
+    with pytest.raises(BadInput, match="exists"):
+        results.export_member(path, "1", one)
+    with pytest.raises(BadInput, match="no member 'seven'"):
+        results.export_member(path, "seven", tmp_path / "x.nc")
+
+
+def test_units_are_written_as_udunits_spells_them():
+    assert udunits("pM") == "pmol/L" and udunits("pM/day") == "pmol/L/day" and udunits("1/pM") == "L/pmol"
+    assert udunits("GPa") == "GPa" and udunits("mm2") == "mm2"
+
+
+def test_text_attributes_are_ascii(tmp_path):
+    """Octave and MATLAB cannot read netCDF string attributes, which non-ASCII text becomes."""
+    import netCDF4
+    sec = disk_section()
+    path = tmp_path / "r.nc"
+    w = results.ResultWriter(path, sec, attrs={"preset_note": "s_f = 100 (docs/model.md §10.3), κ in pM/day"},
+                             labels=["µCT"])
+    w.close()
+    with netCDF4.Dataset(path) as ds:
+        assert ds.preset_note == "s_f = 100 (docs/model.md Sec. 10.3), kappa in pM/day"
+        assert all(isinstance(ds.getncattr(a), str) and ds.getncattr(a).isascii()
+                   for a in ds.ncattrs() if isinstance(ds.getncattr(a), str))
+    assert results.ascii_text("é") == "\\xe9"

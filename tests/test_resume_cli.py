@@ -49,6 +49,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import random  # noqa: E402
 import re  # noqa: E402
+import shutil  # noqa: E402
 import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -196,11 +197,11 @@ def test_full_disk_keeps_earlier_intervals_readable_and_resumes(tmp_path, monkey
     n = int(re.search(r"the (\d+) intervals up to day", err).group(1))
     assert n in (3, 4)   # the 4th failed after its data and time were handed to HDF5: closing may store it
     monkeypatch.undo()
-    with xr.open_dataset(out / "result.nc") as ds:
-        t = ds["time_day"].values
-        assert np.isfinite(t[:n]).all() and not np.isfinite(t[n:]).any()
-        good = ds["fbm"].values[:, :n]
-    np.testing.assert_array_equal(good, _variables(ref / "result.nc")["fbm"][:, :n])
+    with xr.open_dataset(out / "result.nc", decode_times=False) as ds:   # a record in flight has no time yet
+        t = ds["time"].values
+        assert (t[:n] < 1e36).all() and not (t[n:] < 1e36).any()
+        good = ds["fbm"].values[:n]
+    np.testing.assert_array_equal(good, _variables(ref / "result.nc")["fbm"][:n])
     assert cli.main([*RUN, "--years", "6", "--out", str(out), "--resume"]) == 0
     _assert_bitwise_equal(ref / "result.nc", out / "result.nc")
 
@@ -238,8 +239,8 @@ def test_a_real_full_filesystem(tmp_path, monkeypatch, capsys):
         err = capsys.readouterr().err
         assert "No space left on device" in err and len(err.splitlines()) == 1
         n = int(re.search(r"the (\d+) intervals up to day", err).group(1))
-        with xr.open_dataset(disk / "r" / "result.nc") as ds:
-            assert np.isfinite(ds["time_day"].values[:n]).all() and np.isfinite(ds["fbm"].values[:, n - 1]).any()
+        with xr.open_dataset(disk / "r" / "result.nc", decode_times=False) as ds:
+            assert (ds["time"].values[:n] < 1e36).all() and np.isfinite(ds["fbm"].values[n - 1]).any()
         monkeypatch.undo()
         (disk / "r" / "series.csv").unlink()
         assert cli.main([*RUN, "--out", str(disk / "r"), "--resume"]) == 2
@@ -296,3 +297,80 @@ def test_external_kill_9_at_a_random_interval_then_resume(tmp_path):
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
     assert _cli(*run, "--out", str(cut), "--resume").returncode == 0
     _assert_bitwise_equal(ref / "result.nc", cut / "result.nc")
+
+
+LAYOUT1 = Path(__file__).parent / "data" / "layout1_result.nc"   # written by taichi-bone before the CF layout
+
+
+def test_a_result_of_the_earlier_layout_is_viewed_refused_for_resume_and_upgraded(tmp_path, monkeypatch, capsys):
+    """The file of a 2-year run at 3.2 mm that the earlier layout (time_day, y_mm, z_mm, member-first grids)
+    wrote: view and the reader take it as it is, --resume names the upgrade, the upgrade copies everything."""
+    out = tmp_path / "old"
+    out.mkdir()
+    old = out / "result.nc"
+    shutil.copyfile(LAYOUT1, old)
+    before = results.open_result(old)
+    assert before.layout == 1 and before.n_times == 3 and before.times.tolist() == [0.0, 365.0, 730.0]
+    shown = {}
+    monkeypatch.setattr(fielddump, "dump_result", lambda path, out, member=0: shown.setdefault("n", len(
+        results.open_result(path).times)) and [])
+    assert cli.main(["view", str(old), "--out", str(tmp_path / "pictures")]) == 0 and shown["n"] == 3
+    monkeypatch.undo()
+    run = ["run", "osteoporosis", "--years", "2", "--spacing-mm", "3.2", "--no-dumps", "--quiet", "--out", str(out)]
+    capsys.readouterr()
+    assert cli.main([*run, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "earlier results layout" in err and "taichi-bone upgrade" in err and len(err.splitlines()) == 1
+    assert cli.main(["upgrade", str(old), "--quiet"]) == 0
+    before = results.open_result(out / "result.layout1.nc")   # the original, kept
+    after = results.open_result(old)
+    assert after.layout == results.LAYOUT and after.members.keys() == before.members.keys()
+    np.testing.assert_array_equal(after.times, before.times)
+    for name in before.field_names:
+        np.testing.assert_array_equal(after.field(name), before.field(name))
+    for name in before.series_names:
+        np.testing.assert_array_equal(after.series(name), before.series(name))
+    for name in before.static_names:
+        np.testing.assert_array_equal(after.static(name), before.static(name))
+    assert after.units("OCa_pM") == "pmol/L" and before.units("OCa_pM") == "pM"
+    assert {k: v for k, v in after.attrs.items() if k.endswith("_json")} == \
+        {k: v for k, v in before.attrs.items() if k.endswith("_json")}
+    assert cli.main(["upgrade", str(old)]) == 2 and "current results layout already" in capsys.readouterr().err
+
+
+def test_results_name_no_folder_of_the_machine_and_rerun_from_anywhere(tmp_path):
+    """A scan file and the result folder given as absolute paths: config.toml, summary.json and the section's
+    metadata name the scan relative to the result folder, the thread count asked for is kept, and config.toml
+    reruns bit for bit from another working directory."""
+    yy, zz = np.mgrid[-4:4:11j, -4:4:11j]
+    r = np.hypot(yy, zz)
+    fbm = np.where(r < 2.5, 0.05, 0.92)
+    fbm[r > 4.1] = np.nan
+    scan = tmp_path / "scans" / "ring.npy"
+    scan.parent.mkdir()
+    np.save(scan, fbm)
+    out = tmp_path / "results" / "ring"
+    run = ["run", "osteoporosis", "--years", "2", "--scan", str(scan), "--spacing-mm", "0.8", "--no-dumps",
+           "--quiet"]
+    res = _cli(*run, "--threads", "1", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    import tomllib
+    saved = tomllib.loads((out / "config.toml").read_text())
+    assert saved["run"]["scan"] == "../../scans/ring.npy" and saved["run"]["threads"] == 1
+    assert saved["run"]["out"] == "results"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["result"] == "result.nc"
+    with netCDF4.Dataset(out / "result.nc") as ds:
+        texts = {a: ds.getncattr(a) for a in ds.ncattrs() if isinstance(ds.getncattr(a), str)}
+        assert json.loads(ds.section_meta_json)["source"] == "../../scans/ring.npy"
+        assert json.loads(ds.runtime_json)["cpu_threads"] == 1
+    for where, text in [*texts.items(), ("config.toml", (out / "config.toml").read_text()),
+                        ("summary.json", (out / "summary.json").read_text())]:
+        assert str(tmp_path) not in text and str(Path.home()) + "/" not in text, where
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    again = subprocess.run([str(Path(sys.executable).with_name("taichi-bone")), "run", "--config",
+                            str(out / "config.toml"), "--out", "again", "--quiet", "--no-dumps"],
+                           capture_output=True, text=True, timeout=120, cwd=elsewhere)
+    assert again.returncode == 0, again.stderr
+    _assert_bitwise_equal(out / "result.nc", elsewhere / "again" / "result.nc")

@@ -53,14 +53,14 @@ def test_result_file_opens_with_xarray(coarse, tmp_path):
     ds = xr.open_dataset(tmp_path / "result.nc")
     for name in ("fbm", "OCp_pM", "OCa_pM", "OBp_pM", "OBa_pM", "mu", "chi_per_day", "psi_micro_GPa",
                  "psi_tissue_GPa", "eps_xx"):
-        assert ds[name].dims == ("member", "time", "y", "z"), name
-    assert ds["bone_area_mm2"].dims == ("member", "time")
+        assert ds[name].dims == ("time", "member", "y", "z"), name
+    assert ds["bone_area_mm2"].dims == ("time", "member")
     assert ds["chi_per_day"].attrs["units"] in ("1/day", "day-1", "1/d")
     assert ds["bone_area_mm2"].attrs["units"] in ("mm2", "mm^2", "mm²")
     assert ds.attrs["preset"] == "paper" and "inferred" in ds.attrs["preset_note"]
-    area = ds["bone_area_mm2"].values[0]
+    area = ds["bone_area_mm2"].values[:, 0]
     assert area[-1] != area[0]
-    assert ds["load_factor"].values[0, 0] == pytest.approx(0.2) and ds["load_factor"].values[0, -1] == 1.0
+    assert ds["load_factor"].values[0, 0] == pytest.approx(0.2) and ds["load_factor"].values[-1, 0] == 1.0
     ds.close()
 
 

@@ -117,7 +117,7 @@ def _split(doc: dict) -> tuple[dict, dict]:
     return base, study
 
 
-def _scan_entry(item, spacing_mm: float, where: str) -> ScanEntry:
+def _scan_entry(item, spacing_mm: float, where: str, folder: Path) -> ScanEntry:
     from .. import scan
     if isinstance(item, str):
         item = {"bundled": item} if item in scan.PRESETS else {"file": item}
@@ -143,10 +143,10 @@ def _scan_entry(item, spacing_mm: float, where: str) -> ScanEntry:
                                 spacing_mm=spacing_mm, keep_grey=False).section
             label = item.get("label", f"{item['generate']}-seed{seed}")
         elif kind == "grid":
-            sec = scan.load_fbm_grid(item["grid"], item.get("spacing_mm"))
+            sec = scan.load_fbm_grid(config.case_relative(item["grid"], folder), item.get("spacing_mm"))
             label = item.get("label", Path(item["grid"]).stem)
         else:
-            path = Path(item["file"])
+            path = Path(config.case_relative(item["file"], folder))
             if not path.is_file():
                 raise BadInput(f"{where}: scan file {str(path)!r} does not exist; check the path")
             kw = {}
@@ -226,6 +226,7 @@ def load_study(path=None, sets=(), *, text: str | None = None) -> Study:
     Raises:
         BadInput: any problem of the file (one sentence naming it and the fix), before any run starts.
     """
+    folder = Path.cwd() if path is None else Path(path).parent   # scan files are relative to the study file
     if text is None:
         p = Path(path)
         if not p.is_file():
@@ -254,7 +255,7 @@ def load_study(path=None, sets=(), *, text: str | None = None) -> Study:
     scan_items = st.get("scans", [base.run.scan])
     if not isinstance(scan_items, list) or not scan_items:
         raise BadInput("study.scans must be a non-empty list of scans")
-    scans = tuple(_scan_entry(item, spacing, f"study.scans[{i}]") for i, item in enumerate(scan_items))
+    scans = tuple(_scan_entry(item, spacing, f"study.scans[{i}]", folder) for i, item in enumerate(scan_items))
     labels = [s.label for s in scans]
     if len(set(labels)) != len(labels):
         raise BadInput(f"study.scans has repeated labels {labels}; give each a distinct label = '...'")

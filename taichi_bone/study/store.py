@@ -15,8 +15,10 @@ Layout of ``DIR``:
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -97,11 +99,15 @@ def read_chunks(out: Path) -> tuple[dict, dict, list]:
 
 
 def samples_csv(study) -> str:
-    """The design's sample matrix as CSV (SALib's layout: a ``levels`` factor as its index u in [0, L))."""
-    names = study.design.names
-    lines = [",".join(["row", *names])]
-    for i, x in enumerate(study.X):
-        lines.append(",".join([str(i), *(repr(float(v)) for v in x)]))
+    """The design's samples as CSV: each factor's value under its name (as in ``runs.csv``), and for a ``levels``
+    or grid factor also the sample matrix's entry, its index u in [0, L) in SALib's layout, as ``NAME_index``."""
+    factors = study.design.factors
+    indexed = [f.key for f in factors if f.kind in ("levels", "values")]
+    lines = [",".join(["row", *study.design.names, *(f"{k}_index" for k in indexed)])]
+    for i, (x, vals) in enumerate(zip(study.X, study.design.values(study.X))):
+        u = {f.key: float(v) for f, v in zip(factors, x)}
+        lines.append(",".join([str(i), *(_csv_cell(_fmt(vals[k])) for k in study.design.names),
+                               *(repr(u[k]) for k in indexed)]))
     return "\n".join(lines) + "\n"
 
 
@@ -150,29 +156,57 @@ def _csv_cell(s: str) -> str:
     return s
 
 
+#: long names of the run table's own columns (the design's and the outputs' columns are named after them)
+_COLUMN_NAMES = {"scan": "scan label", "scenario": "scenario name", "row": "row of the design's sample matrix",
+                 "error": "why the run failed (empty: it finished)"}
+
+
+def nc_name(column: str) -> str:
+    """A run-table column as a CF variable name (letters, digits and underscores): ``stimulus.K_GPa`` ->
+    ``stimulus_K_GPa``; the column's own name is kept in the variable's ``column`` attribute."""
+    return re.sub(r"[^A-Za-z0-9_]", "_", column)
+
+
+def _cf_attrs(study, title: str) -> dict:
+    from ..results import ascii_text
+    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return {"Conventions": "CF-1.8", "title": ascii_text(title), "history": f"{stamp} created by taichi-bone",
+            "design": study.design.method, "study_toml": ascii_text(study.text)}
+
+
 def _write_netcdf(path: Path, study, cols: list[str], recs: list[dict]) -> Path:
     import xarray as xr
-    data = {}
+
+    from ..results import ascii_text, guess_units
+    from ..units import udunits
+    data, encoding = {}, {}
+    design = set(study.design.names)
     for c in cols:
         if c == "run":
             continue
         vals = [rec.get(c) for rec in recs]
+        name = nc_name(c)
+        attrs = {"column": c, "long_name": _COLUMN_NAMES.get(c) or (f"sampled value of {c}" if c in design else
+                                                                    c.replace("_", " "))}
         if all(isinstance(v, (int, float)) and not isinstance(v, bool) or v is None for v in vals) and \
                 any(v is not None for v in vals):
-            data[c] = ("run", np.array([np.nan if v is None else float(v) for v in vals]))
-        else:
-            data[c] = ("run", np.array(["" if v is None else str(v) for v in vals], dtype=object))
-    ds = xr.Dataset(data, coords={"run": [rec["run"] for rec in recs]},
-                    attrs={"title": f"taichi-bone study {study.name}", "design": study.design.method,
-                           "study_toml": study.text})
-    return _save_dataset(ds, path, "the run table")
+            attrs["units"] = udunits(guess_units(c.rsplit(".", 1)[-1]))
+            data[name] = ("run", np.array([np.nan if v is None else float(v) for v in vals]), attrs)
+        else:   # text as netCDF char arrays, which every client (Octave's and MATLAB's too) reads
+            data[name] = ("run", np.array([ascii_text("" if v is None else str(v)) for v in vals], dtype=object),
+                          attrs)
+            encoding[name] = {"dtype": "S1"}
+    ds = xr.Dataset(data, coords={"run": ("run", np.array([rec["run"] for rec in recs], dtype=np.int32),
+                                          {"long_name": "run id"})},
+                    attrs=_cf_attrs(study, f"taichi-bone study {study.name}: one row per run"))
+    return _save_dataset(ds, path, "the run table", encoding)
 
 
-def _save_dataset(ds, path: Path, what: str) -> Path:
+def _save_dataset(ds, path: Path, what: str, encoding: dict | None = None) -> Path:
     """Write an xarray Dataset as NetCDF to a temporary name and rename it (complete or absent)."""
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     try:
-        ds.to_netcdf(tmp)
+        ds.to_netcdf(tmp, encoding=encoding)
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
@@ -198,18 +232,32 @@ def write_fields(out: Path, study, bodies: list) -> Path | None:
                     times[int(name[3:])] = z["times_day"]
     if not per_run:
         return None
-    arrays = []
+    from ..results import CALENDAR, TIME_UNITS
+    data, coords, encoding = {}, {}, {}
     for rid in sorted(per_run):
         run = study.runs[rid]
         sec = study.scans[run.scan].section
         grid = np.stack([sec.scatter(f) for f in per_run[rid]])
         # sections and scenarios differ in shape and output times: dimensions per scan and per scenario
         t, y, z = f"time_scenario{run.scenario}", f"y_scan{run.scan}", f"z_scan{run.scan}"
-        arrays.append(xr.DataArray(grid, dims=(t, y, z), coords={t: times[rid]}, name=f"fbm_run{rid}",
-                                   attrs={"scan": study.scans[run.scan].label,
-                                          "scenario": study.scenarios[run.scenario].name}))
-    ds = xr.merge([a.to_dataset() for a in arrays], compat="override", join="outer")
-    return _save_dataset(ds, Path(out) / "fields.nc", "the fields")
+        if t not in coords:
+            coords[t] = (t, np.asarray(times[rid], dtype=np.float64),
+                         {"standard_name": "time", "axis": "T", "calendar": CALENDAR, "units": TIME_UNITS,
+                          "long_name": f"time since day 0 of scenario {study.scenarios[run.scenario].name}"})
+            encoding[t] = {"_FillValue": None}
+        if y not in coords:
+            yy, zz = sec.coordinates_mm()
+            label = study.scans[run.scan].label
+            coords[y] = (y, yy[:, 0], {"units": "mm", "long_name": f"antero-posterior coordinate y of scan {label}"})
+            coords[z] = (z, zz[0], {"units": "mm", "long_name": f"medio-lateral coordinate z of scan {label}"})
+            encoding[y] = encoding[z] = {"_FillValue": None}
+        data[f"fbm_run{rid}"] = ((t, y, z), grid,
+                                 {"units": "1", "long_name": f"bone matrix volume fraction of run {rid}",
+                                  "scan": study.scans[run.scan].label,
+                                  "scenario": study.scenarios[run.scenario].name})
+    # times are days: no decoding round trip, the values are written as they are with their CF units
+    ds = xr.Dataset(data, coords=coords, attrs=_cf_attrs(study, f"taichi-bone study {study.name}: fbm fields"))
+    return _save_dataset(ds, Path(out) / "fields.nc", "the fields", encoding)
 
 
 def read_table(path) -> list[dict]:
