@@ -60,16 +60,15 @@ CUDA_BLOCK_DIM = 128
 CPU_MIN_CHUNK = 512
 
 
-def rve_loop(n: int) -> tuple[int, int]:
-    """``(n_iter, stride)`` of an RVE kernel's parallel loop over ``n`` RVEs (see :func:`rve_index`).
+def rve_loop(n: int, threads: int) -> tuple[int, int]:
+    """``(n_iter, stride)`` of an RVE kernel's parallel loop over ``n`` RVEs (see :func:`rve_index`), for a CPU
+    pool of ``threads`` threads (1 on a GPU).
 
-    On a CPU pool of T > 1 threads: ``stride = T`` and ``n_iter = T·max(ceil(n/T), CPU_MIN_CHUNK)``, so that each
+    For T > 1 threads: ``stride = T`` and ``n_iter = T·max(ceil(n/T), CPU_MIN_CHUNK)``, so that each
     thread's chunk is exactly ``n_iter/T`` iterations and thread t takes the RVEs t, t+T, t+2T, ... (neighbouring
     RVEs do similar work, so the threads get equal shares; iterations past the last RVE do nothing). Elsewhere
     ``(n, 1)``: the plain loop. Every RVE is computed exactly as in the plain loop, so results do not depend on it.
     """
-    from taichi_bone import runtime
-    threads = runtime.current().cpu_threads if runtime.is_initialised() and runtime.current().arch == "cpu" else 1
     if threads <= 1 or n <= 1:
         return int(n), 1
     return threads * max(-(-int(n) // threads), CPU_MIN_CHUNK), threads

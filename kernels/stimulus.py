@@ -44,11 +44,8 @@ def coupling_kernel(mu: ti.types.ndarray(dtype=ti.f64, ndim=1), kappa: ti.f64, P
 
 
 def mu_taichi(psi_GPa, psi0_GPa, K_GPa: float = 1e-6):
-    """Host wrapper of :func:`mu_kernel`: μ for 1-D float64 arrays (initialises CPU float64 Taichi if needed)."""
+    """Host wrapper of :func:`mu_kernel`: μ for 1-D float64 arrays (Taichi initialised by the caller)."""
     import numpy as np
-
-    from taichi_bone import runtime
-    runtime.ensure()
 
     psi = np.ascontiguousarray(psi_GPa, dtype=np.float64).ravel()
     psi0 = np.ascontiguousarray(psi0_GPa, dtype=np.float64).ravel()

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Thin entry point: `python scripts/bench.py ...` is `taichi-bone bench ...` (see `--help`)."""
+"""Thin entry point: `python scripts/bench.py ...` is `taichi-bone-bench ...` (see `--help`)."""
 import sys
 
-from taichi_bone.cli import main
+from taichi_bone.bench.command import main
 
 if __name__ == "__main__":
-    sys.exit(main(["bench", *sys.argv[1:]]))
+    sys.exit(main(sys.argv[1:]))

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check in one call on a CUDA machine: the GPU test tier, then `taichi-bone bench --arch cuda`
+# The GPU check in one call on a CUDA machine: the GPU test tier, then `taichi-bone-bench --arch cuda`
 # in float64 (its precision group runs the same 40-year case in float32 and reports the error), a float32 pass of
 # the kernel rows, the SciPy/NumPy baselines (they run on the CPU), and the end-to-end rows last. Each stage has its
 # own time limit so that the whole fits a 10-minute limit (about 9.5 minutes at most); a stage that fails or runs out of time does not

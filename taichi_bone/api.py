@@ -15,13 +15,14 @@ called first with other settings; it is never left at Taichi's own float32 defau
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .case import configure, fbm_cap_of, resolve_scenario, resolve_section, set_strings
 from .errors import BadInput
 from .params import ModelParams
 from .units import DAYS_PER_YEAR
@@ -33,68 +34,6 @@ __all__ = ["RunResult", "StudyResult", "calibrate", "configure", "resolve_scenar
 CALIBRATIONS = {"pth": ("hormones", "PTH_osteoporosis_pM"),
                 "kappa-micro": ("stimulus", "kappa_micro_pM_per_day"),
                 "kappa-tissue": ("stimulus", "kappa_tissue_pM_per_day")}
-
-
-def _set_strings(values: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
-    """``{"stimulus.kind": "tissue"}`` or ``["stimulus.kind=tissue"]`` as ``--set`` strings."""
-    if values is None:
-        return []
-    if isinstance(values, Mapping):
-        from .config import format_set
-        return [format_set(k, v) for k, v in values.items()]
-    if isinstance(values, str):
-        return [values]
-    return [str(v) for v in values]
-
-
-def configure(config=None, set: Mapping[str, Any] | Sequence[str] | None = None, **run_options):  # noqa: A002
-    """The resolved configuration: package defaults < ``config`` file < ``set`` < ``run_options``.
-
-    Args:
-        config: a TOML case file (path), or ``None``.
-        set: overrides ``{"section.key": value}`` (or ``"section.key=value"`` strings), as ``--set``.
-        run_options: ``[run]`` keys given directly, e.g. ``scan="elderly"``, ``spacing_mm=1.6``,
-            ``duration_years=10``; ``None`` values are ignored.
-
-    Returns:
-        A :class:`~taichi_bone.config.ResolvedConfig`.
-    """
-    from . import config as config_mod
-    sets = _set_strings(set) + _set_strings({f"run.{k}": v for k, v in run_options.items() if v is not None})
-    return config_mod.resolve(file=config, sets=sets)
-
-
-def resolve_scenario(cfg, scenario=None):
-    """The scenario of a run: ``scenario`` (a name, a TOML file or a :class:`~taichi_bone.scenarios.Scenario`),
-    else the case's ``[scenario]`` table, else ``run.scenario``; baseline and osteoporosis last
-    ``run.duration_years``."""
-    from . import scenarios
-    if isinstance(scenario, scenarios.Scenario):
-        return scenario
-    if scenario is None and cfg.scenario:
-        return scenarios.Scenario.from_dict(cfg.scenario)
-    scen = scenarios.load_scenario(scenario if scenario is not None else cfg.run.scenario)
-    if scen.name in ("baseline", "osteoporosis"):
-        scen = scen.with_duration(cfg.run.duration_years * DAYS_PER_YEAR)
-    return scen
-
-
-def resolve_section(cfg, scan=None):
-    """The section to simulate: ``scan`` (a :class:`~taichi_bone.section.Section`, a bundled name, an image or
-    an fbm grid), else ``run.scan``, on the grid ``run.spacing_mm``."""
-    from . import scan as scan_mod
-    from .section import Section
-    if isinstance(scan, Section):
-        return scan
-    name = str(scan) if scan is not None else cfg.run.scan
-    if name in scan_mod.PRESETS:
-        return scan_mod.bundled_section(name, spacing_mm=cfg.run.spacing_mm)
-    return scan_mod.load_section(name, spacing_mm=cfg.run.spacing_mm)
-
-
-def fbm_cap_of(cfg) -> float | None:
-    """The cap on the initial fbm of a configuration (``None``: no cap, ``run.fbm_cap = 1``)."""
-    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
 
 
 def _members(cfg, params) -> list[ModelParams]:
@@ -297,7 +236,7 @@ def run_study(file, out, *, set=None, scheduler: str | None = None, workers: int
         raise BadInput(f"no study file {str(file)!r}; give a study .toml file or a bundled study name "
                        "('osteoporosis-gsa', 'cohort')")
     from . import runtime
-    spec = load_study(path, sets=_set_strings(set))
+    spec = load_study(path, sets=set_strings(set))
     # the tasks run where the caller's runtime runs (tb.init), else where the study file says
     rt = runtime.current() if runtime.is_initialised() else None
     arch, precision = (rt.arch, rt.precision) if rt is not None else (spec.base.run.arch, spec.base.run.precision)

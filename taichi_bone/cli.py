@@ -60,18 +60,18 @@ def _flag_sets(args, flags=(*CASE_FLAGS, ("scenario", "run.scenario"), ("out", "
 
 def _section_from(cfg):
     """The section to simulate (run.scan), as the Python API resolves it."""
-    from .api import resolve_section
+    from .case import resolve_section
     return resolve_section(cfg)
 
 
 def _scenario(cfg):
     """The case's scenario ([scenario] table or run.scenario), as the Python API resolves it."""
-    from .api import resolve_scenario
+    from .case import resolve_scenario
     return resolve_scenario(cfg)
 
 
 def _cap(cfg):
-    from .api import fbm_cap_of
+    from .case import fbm_cap_of
     return fbm_cap_of(cfg)
 
 
@@ -411,14 +411,6 @@ def cmd_verify(args):
     return 0
 
 
-def cmd_bench(args):
-    _init(args)
-    from . import bench
-    report = bench.run_all(quick=args.quick, out=Path(args.out), include=args.only)
-    print(bench.format_report(report))
-    return 0
-
-
 def cmd_config(args):
     from . import config
     if args.show:
@@ -430,13 +422,8 @@ def cmd_config(args):
 
 
 # ---------------------------------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser of every subcommand (their help texts are the user documentation)."""
-    ap = argparse.ArgumentParser(prog="taichi-bone", description=(
-        "Femur mid-shaft bone remodelling (Lerebours et al. 2016) on Taichi kernels: scans to fbm grids, "
-        "micromechanics and beam theory, cell population dynamics, calibrations and the paper's studies."),
-        epilog=EPILOG)
-    ap.add_argument("--version", action="version", version=f"taichi-bone {__version__}")
+def runtime_options() -> argparse.ArgumentParser:
+    """The runtime flags every command takes (a parent parser), here and in ``taichi-bone-bench``."""
     common = argparse.ArgumentParser(add_help=False)
     g = common.add_argument_group("runtime")
     g.add_argument("--arch", choices=["cpu", "cuda", "auto"], default=None, help="Taichi backend (default cpu)")
@@ -445,6 +432,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true", help="no progress bar, no messages")
     g.add_argument("--debug", action="store_true", help="show tracebacks")
     g.add_argument("--debug-kernels", action="store_true", help="bounds-checked kernels (slow)")
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every subcommand (their help texts are the user documentation)."""
+    ap = argparse.ArgumentParser(prog="taichi-bone", description=(
+        "Femur mid-shaft bone remodelling (Lerebours et al. 2016) on Taichi kernels: scans to fbm grids, "
+        "micromechanics and beam theory, cell population dynamics, calibrations and the paper's studies."),
+        epilog=EPILOG)
+    ap.add_argument("--version", action="version", version=f"taichi-bone {__version__}")
+    common = runtime_options()
     cfgp = argparse.ArgumentParser(add_help=False)
     c = cfgp.add_argument_group("configuration")
     c.add_argument("--config", help="TOML case file (layered over the package defaults)")
@@ -576,12 +574,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     add("verify", cmd_verify, "Kernel integrators against the SciPy Radau reference: error table.")
 
-    p = add("bench", cmd_bench, "Performance benchmarks (table + JSON).")
-    p.add_argument("--out", default="results/bench")
-    p.add_argument("--quick", action="store_true", help="a reduced version in seconds (smoke test)")
-    p.add_argument("--only", action="append", default=None, metavar="GROUP",
-                   help="run only these benchmark groups (repeatable or comma-separated; an unknown name lists them)")
-
     p = add("config", cmd_config, "Show every configuration key with units and defaults, or the resolved "
                                   "configuration of a case.", (common, cfgp))
     p.add_argument("--show", action="store_true", help="all keys with units, defaults and sources")
@@ -591,19 +583,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Entry point of the ``taichi-bone`` console script; returns the exit code (0, 1 or 2)."""
+    return run_entry(build_parser(), lambda args: args.func(args), argv)
+
+
+def run_entry(parser: argparse.ArgumentParser, func, argv=None) -> int:
+    """Parse ``argv`` and run ``func(args)`` with the exit codes of the module docstring (an entry point's body)."""
     from . import runtime
     from .errors import BadInput, UnstableStep
     runtime.set_environment()       # before anything imports taichi or opens a results file
-    ap = build_parser()
-    args = ap.parse_args(argv)
+    args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except BadInput as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"taichi-bone: error: {exc}", file=sys.stderr)
-        return 2
-    except UnstableStep as exc:
+        return int(func(args) or 0)
+    except (BadInput, UnstableStep) as exc:
         if args.debug:
             traceback.print_exc()
         print(f"taichi-bone: error: {exc}", file=sys.stderr)

@@ -154,7 +154,8 @@ class CellIntegrator:
     """
 
     def __init__(self, params_matrix, scheme: str = "ros4", rtol: float = DEFAULT_RTOL):
-        runtime.ensure()
+        rt = runtime.ensure()
+        self._threads = rt.cpu_threads if rt.arch == "cpu" else 1      # the RVE loops' plan (kernels.schemes)
         self.params = C.check_packed(params_matrix)
         self.scheme = scheme
         spec = registry.get(scheme)
@@ -237,7 +238,7 @@ class CellIntegrator:
             steps = np.empty((S, n, 2), dtype=np.int32)
             if n > 0:
                 K.advance_adaptive(y, m, mem, self.params, spans, hstep, self.rtol, ATOL_REL, MAX_ADAPTIVE_STEPS,
-                                   out, hout, flags, steps, *K.rve_loop(n))
+                                   out, hout, flags, steps, *K.rve_loop(n, self._threads))
                 hstep[:] = hout[-1]
             else:
                 out[:] = y
@@ -251,7 +252,8 @@ class CellIntegrator:
                     np.copyto(out[s], prev)
                 steps[s, :, 0] = nsteps
                 if nsteps > 0 and n > 0:
-                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s], *K.rve_loop(n))
+                    K.advance(out[s], m, mem, self.params, nsteps, dt_eff, self.code, flags[s],
+                              *K.rve_loop(n, self._threads))
                 prev = out[s]
             self.last_hsteps = np.full((S, n), float(dt))
         self.last_segment_steps = steps

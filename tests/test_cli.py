@@ -9,7 +9,7 @@ from taichi_bone import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["run", "calibrate", "study", "tables", "mechanics", "prepare", "generate-scan", "figures", "view",
-            "verify", "bench", "config"]
+            "export", "upgrade", "verify", "config"]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS)
@@ -28,6 +28,15 @@ def test_top_level_help_lists_every_command(capsys):
     out = capsys.readouterr().out
     for cmd in COMMANDS:
         assert cmd in out
+
+
+def test_the_benchmarks_have_their_own_command(capsys):
+    from taichi_bone.bench import command
+    with pytest.raises(SystemExit) as e:
+        command.main(["--help"])
+    assert e.value.code == 0 and "usage: taichi-bone-bench" in capsys.readouterr().out
+    assert command.main(["--only", "nonesuch", "--quiet"]) == 2
+    assert "nonesuch" in capsys.readouterr().err
 
 
 def test_bad_input_exits_2_with_one_sentence(tmp_path, capsys):

@@ -179,7 +179,8 @@ def test_round_robin_rve_loop_matches_the_plain_loop_bitwise(n):
     y0 = cells.steady_state(np.linspace(0.01, 0.99, n), prm[0])
     mu = np.linspace(-0.5, 0.5, n)
     mem = np.zeros(n, np.int32)
-    n_iter, stride = K.rve_loop(n)
+    from taichi_bone import runtime
+    n_iter, stride = K.rve_loop(n, runtime.current().cpu_threads)
     assert n_iter >= n and n_iter % stride == 0
     spans = np.array([200.0, 165.0])
     res = {}

@@ -90,10 +90,10 @@ def test_kernel_classes_initialise_cpu_float64_for_the_user():
 
 
 def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
-    """Simulation, BeamSolver (and so solve_beam), CellIntegrator and mu_taichi initialise Taichi for the user."""
+    """Simulation, BeamSolver (and so solve_beam) and CellIntegrator initialise Taichi for the user; the kernels
+    below them do not (the layering of docs/CONTRIBUTING.md)."""
     from taichi_bone import beam, cells, params, scenarios, section
     from taichi_bone.integrators import CellIntegrator
-    from taichi_bone.kernels import stimulus as kst
     from taichi_bone.simulation import Simulation
     calls = []
     real = runtime.ensure
@@ -105,8 +105,7 @@ def test_every_kernel_owning_entry_class_ensures_the_runtime(monkeypatch):
     for make in (lambda: Simulation(sec, [p], scenarios.osteoporosis(0.1)),
                  lambda: beam.BeamSolver(y.ravel(), z.ravel(), 0.64, p.micro, p.loads),
                  lambda: beam.solve_beam(fbm.ravel(), y.ravel(), z.ravel(), 0.64, p.micro, p.loads),
-                 lambda: CellIntegrator(cells.pack_parameters(p)),
-                 lambda: kst.mu_taichi(np.ones(3), np.ones(3))):
+                 lambda: CellIntegrator(cells.pack_parameters(p))):
         n = len(calls)
         make()
         assert len(calls) > n

@@ -1,4 +1,4 @@
-"""The benchmark application of ``taichi-bone bench``: a registry of benchmark groups, one loop, one report.
+"""The benchmark application of ``taichi-bone-bench``: a registry of benchmark groups, one loop, one report.
 
 * :mod:`.registry`: ``GROUPS`` ``{name: BenchGroup}`` and the :func:`benchmark_group` decorator;
 * :mod:`.loop`: :func:`run_all`, every group in turn, ``bench.json`` / ``bench.txt`` rewritten after each;

@@ -17,7 +17,7 @@ class BenchGroup:
     """One benchmark group.
 
     Attributes:
-        name: the name given to ``taichi-bone bench --only``.
+        name: the name given to ``taichi-bone-bench --only``.
         run: ``run(ctx) -> (rows, summary)``: the rows (``ctx.row(...)``) and a summary dictionary that later
             groups and the targets may read (``ctx.summary[name]``).
         targets: ``targets(summary, quick) -> [target, ...]`` for the report (may be None).

@@ -33,7 +33,7 @@ def format_report(report: dict) -> str:
     """The report as a plain-text table (one line per row), the targets and the FLOP analysis."""
     m = report["meta"]
     mach, rt = m["machine"], m["runtime"]
-    lines = [(f"taichi-bone bench{' (quick)' if m.get('quick') else ''}: commit {m['commit']}, "
+    lines = [(f"taichi-bone-bench{' (quick)' if m.get('quick') else ''}: commit {m['commit']}, "
               f"{mach['cpu_model']} ({mach['logical_cpus']} logical CPUs), arch {rt['arch']}, {rt['precision']}, "
               f"{rt['threads']} threads"
               f"{' pinned to CPUs ' + ','.join(map(str, rt['pinned_cpus'])) if rt.get('pinned_cpus') else ''}, "

@@ -175,12 +175,12 @@ def _scenario_entry(item, base: config.ResolvedConfig, where: str) -> Scenario:
             raise BadInput(f"{where}: {exc}") from None
     if not isinstance(item, str):
         raise BadInput(f"{where} must be a scenario name, a scenario file or a table, got {item!r}")
-    from ..api import resolve_scenario  # baseline and osteoporosis last the base case's run.duration_years
+    from ..case import resolve_scenario  # baseline and osteoporosis last the base case's run.duration_years
     return resolve_scenario(base, item)
 
 
 def _base_scenario(base: config.ResolvedConfig) -> Scenario:
-    from ..api import resolve_scenario
+    from ..case import resolve_scenario
     return resolve_scenario(base)
 
 
