@@ -10,8 +10,8 @@ file at the same time.
 Layout (CF-1.8, checked by a CF checker, VTK's reader and xarray in the tests; docs/results.md):
 
 * dimensions ``time`` (unlimited), ``member`` (K ensemble members), ``y`` (ny), ``z`` (nz), ``label_length``;
-* coordinate variables ``time(time)`` (days since the scenario's day 0, written ``0000-01-01`` in the
-  ``365_day`` calendar, so a date's year is the simulated year), ``member(member)`` (index), ``y(y)`` and
+* coordinate variables ``time(time)`` (days since the scenario's day 0, written ``0001-01-01`` in the
+  ``365_day`` calendar, so year N is the N-th simulated year), ``member(member)`` (index), ``y(y)`` and
   ``z(z)`` (mm, model frame: y antero-posterior, +y anterior; z medio-lateral, +z lateral; docs/model.md §1),
   and the auxiliary label coordinate ``member_label(member, label_length)``;
 * snapshot grids ``(time, member, y, z)``, NaN outside the section (time first: VTK's reader, and so
@@ -71,8 +71,10 @@ SNAPSHOT_STORAGE = {"zlib": False, "fletcher32": True}
 #: the layout this module writes, stored as the global attribute ``taichi_bone_layout`` (1: the earlier layout,
 #: which has no such attribute)
 LAYOUT = 2
-#: the time coordinate: days since the scenario's day 0; 365-day years, so a date's year is the simulated year
-TIME_UNITS, CALENDAR = "days since 0000-01-01 00:00:00", "365_day"
+#: the time coordinate: days since the scenario's day 0, which is 1 January of year 1 in a calendar of 365-day
+#: years (the package's year), so the simulated years are the calendar's years 1, 2, ...; year 0 would read more
+#: plainly but UDUNITS, and so the NCAS CF checker, rejects it
+TIME_UNITS, CALENDAR = "days since 0001-01-01 00:00:00", "365_day"
 #: what a time not yet written reads as (netCDF's default fill: a coordinate variable has no _FillValue)
 _TIME_FILL = float(netCDF4.default_fillvals["f8"])
 #: the longest member label stored (longer ones are cut in the file; the labels_json attribute keeps them whole)
@@ -266,7 +268,7 @@ class ResultWriter:
         v.units, v.calendar, v.standard_name, v.axis = TIME_UNITS, CALENDAR, "time", "T"
         v.long_name = "simulated time since the start of the scenario (day 0)"
         v = ds.createVariable("member", "i4", ("member",))
-        v.long_name = "ensemble member index"
+        v.long_name, v.units = "ensemble member index", "1"
         v[:] = np.arange(k, dtype=np.int32)
         v = ds.createVariable("member_label", "S1", ("member", "label_length"))
         v.long_name = "ensemble member label"

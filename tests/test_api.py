@@ -12,7 +12,7 @@ def test_run_accepts_one_parameter_set_or_a_list(tmp_path):
     assert isinstance(one.loss, float) and both.loss.shape == (2,)
     np.testing.assert_array_equal(both.loss, [one.loss, one.loss])
     assert one.dataset["fbm"].dims == ("time", "member", "y", "z")
-    assert one.times_years[-1] == pytest.approx(1.0) and one.dataset.indexes["time"][-1].year == 1
+    assert one.times_years[-1] == pytest.approx(1.0) and one.dataset.indexes["time"][-1].year == 2
     with pytest.raises(tb.BadInput, match="ModelParams"):
         tb.run("disuse", params={"stimulus.kind": "tissue"}, spacing_mm=1.6)
 

@@ -1,9 +1,10 @@
 """Result files opened by the clients users open them with, none of them written by this project: the IOOS
-compliance checker (CF-1.8), VTK's NetCDF CF reader (what ParaView uses), xarray with both of its netCDF engines
+compliance checker and the NCAS CF checker (CF-1.8), VTK's NetCDF CF reader (what ParaView uses), xarray with both of its netCDF engines
 and GNU Octave's netcdf package (the MATLAB stand-in), on a single run, a 3-member ensemble and a 6-run study.
 
-The slow tier runs them; each client is installed with ``pip install ".[clients]"`` (Octave:
-``apt-get install octave octave-netcdf``) and a missing one skips with the reason.
+The slow tier runs them; each client is installed with ``pip install ".[clients]"`` (from the system: the UDUNITS
+library, ``apt-get install libudunits2-0``, and Octave, ``apt-get install octave octave-netcdf``) and a missing
+one skips with the reason.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,15 +63,43 @@ def files(tmp_path_factory):
 def test_the_cf_checker_finds_no_error(files, name, tmp_path):
     """CF-1.8 by the IOOS compliance checker: no error, and only the warnings the docs justify."""
     pytest.importorskip("compliance_checker", reason='the CF checker is not installed: pip install ".[clients]"')
-    exe = shutil.which("compliance-checker", path=str(__import__("pathlib").Path(sys.executable).parent))
+    exe = Path(sys.executable).with_name("compliance-checker")
     report = tmp_path / "cf.json"
-    subprocess.run([exe, "--test", "cf:1.8", "--format", "json", "--output", str(report), str(files[name])],
+    subprocess.run([str(exe), "--test", "cf:1.8", "--format", "json", "--output", str(report), str(files[name])],
                    capture_output=True, text=True, timeout=300)
     r = json.loads(report.read_text())["cf:1.8"]
     errors = [m for item in r["high_priorities"] for m in item["msgs"]]
     assert r["high_count"] == 0, errors
     warned = sorted(item["name"] for item in r["medium_priorities"] if item["msgs"])
     assert warned == JUSTIFIED_WARNINGS.get(name, []), [item["msgs"] for item in r["medium_priorities"]]
+
+
+#: the NCAS checker downloads its area-type and region tables; no result uses an area type or a region, so a
+#: table of one entry each stands for them (its CF standard-name table is the compliance checker's copy)
+AREA_TYPES = ('<?xml version="1.0"?><area_type_table><version_number>9</version_number><date>2018</date>'
+              '<entry id="land"><description></description></entry></area_type_table>')
+REGIONS = ('<?xml version="1.0"?><standardized_region_list><version_number>4</version_number><date>2018</date>'
+           '<entry id="global"></entry></standardized_region_list>')
+
+
+@pytest.mark.parametrize("name", ["run", "ensemble", "runs.nc", "fields.nc"])
+def test_the_ncas_cf_checker_finds_no_error_and_no_warning(files, name, tmp_path):
+    """CF-1.8 by the NCAS CF checker (cfchecks), which parses every unit with the UDUNITS library."""
+    try:
+        import cfchecker.cfchecks  # noqa: F401  (imports cfunits, which loads UDUNITS)
+    except ImportError:
+        pytest.skip('the NCAS CF checker is not installed: pip install ".[clients]"')
+    except (FileNotFoundError, OSError):
+        pytest.skip("the UDUNITS-2 library is missing: apt-get install libudunits2-0")
+    cc = pytest.importorskip("compliance_checker", reason='pip install ".[clients]"')
+    names = Path(cc.__file__).parent / "data" / "cf-standard-name-table.xml"
+    (tmp_path / "area.xml").write_text(AREA_TYPES)
+    (tmp_path / "region.xml").write_text(REGIONS)
+    exe = Path(sys.executable).with_name("cfchecks")
+    r = subprocess.run([str(exe), "-v", "1.8", "-s", str(names), "-a", str(tmp_path / "area.xml"), "-r",
+                        str(tmp_path / "region.xml"), str(files[name])], capture_output=True, text=True, timeout=300)
+    said = [line for line in r.stdout.splitlines() if line.startswith(("ERROR", "WARN"))]
+    assert "ERRORS detected: 0" in r.stdout and "WARNINGS given: 0" in r.stdout, said or r.stdout[-2000:] + r.stderr
 
 
 def _vtk_reader(path, dims: str | None = None):

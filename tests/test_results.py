@@ -70,12 +70,12 @@ def test_three_intervals_open_with_xarray(tmp_path):
         # every dimension has its coordinate: dates whose year is the simulated year, mm, member labels
         assert set(ds.indexes) == {"time", "member", "y", "z"}
         np.testing.assert_array_equal(results.time_days(ds), [0.0, 730.0, 1460.0])
-        assert [t.year for t in ds.indexes["time"]] == [0, 2, 4]
+        assert [t.year for t in ds.indexes["time"]] == [1, 3, 5]        # the 1st, 3rd and 5th simulated years
         assert ds["time"].encoding["units"] == results.TIME_UNITS
         assert ds["time"].encoding["calendar"] == results.CALENDAR
         assert ds["member_label"].values.tolist() == ["member0", "member1"]
         assert ds["y"].attrs["units"] == "mm" and "axis" not in ds["z"].attrs
-        at = ds["fbm"].sel(time="0002").sel(y=0.0, z=0.0, method="nearest").sel(member=1)
+        at = ds["fbm"].sel(time="0003").sel(y=0.0, z=0.0, method="nearest").sel(member=1)
         assert at.shape == (1,) and float(at[0]) == expected_centre
         assert ds["mask"].dtype == np.int8 and ds["mask"].dims == ("y", "z")
         assert int(ds["mask"].sum()) == int(sec.mask.sum())

@@ -197,7 +197,7 @@ def _write_netcdf(path: Path, study, cols: list[str], recs: list[dict]) -> Path:
                           attrs)
             encoding[name] = {"dtype": "S1"}
     ds = xr.Dataset(data, coords={"run": ("run", np.array([rec["run"] for rec in recs], dtype=np.int32),
-                                          {"long_name": "run id"})},
+                                          {"long_name": "run id", "units": "1"})},
                     attrs=_cf_attrs(study, f"taichi-bone study {study.name}: one row per run"))
     return _save_dataset(ds, path, "the run table", encoding)
 
