@@ -53,6 +53,17 @@ def test_quick_report_structure(quick_report):
     assert "PARTIAL" not in (out / "bench.txt").read_text()
 
 
+@pytest.mark.slow
+def test_the_study_group_measures_both_executors(quick_report):
+    """One process and the LocalCluster, and their ratio, from the quick report's study group."""
+    report, _ = quick_report
+    rows = [r for r in report["rows"] if r["group"] == "study"]
+    assert [r["metric"] for r in rows] == ["throughput", "throughput", "efficiency"]
+    s = report["summary"]["study"]
+    assert s["workers"] >= 1 and s["runs_per_s_one"] > 0 and s["runs_per_s_cluster"] > 0
+    assert s["efficiency"] == pytest.approx(rows[2]["value"])
+
+
 def test_a_killed_run_keeps_the_groups_it_finished(tmp_path, monkeypatch):
     """The report is rewritten after every group: a group that fails (or a time limit) loses only itself."""
     def boom(ctx):

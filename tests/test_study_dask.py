@@ -120,13 +120,3 @@ def test_killed_study_resumes_to_the_same_table(reference, tmp_path):
     assert (out / "runs.csv").read_text() == want
     import json
     assert json.loads((out / "summary.json").read_text())["ran_now"] == 12 - done
-
-
-def test_study_benchmark_group_quick_measures_both_executors():
-    from taichi_bone.bench.common import Context, runtime_env
-    from taichi_bone.bench.groups.study import study
-    ctx = Context(env=runtime_env(), commit="test", quick=True, group="study")
-    rows, s = study(ctx, n_runs=8, chunk=4)
-    assert [r["metric"] for r in rows] == ["throughput", "throughput", "efficiency"]
-    assert s["workers"] >= 1 and s["runs_per_s_one"] > 0 and s["runs_per_s_cluster"] > 0
-    assert all(r["value"] > 0 for r in rows)
