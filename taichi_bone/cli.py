@@ -20,7 +20,7 @@ EPILOG = ("Results always state the parameter preset that made them. The default
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _init(args, cfg=None):
+def init_runtime(args, cfg=None):
     """Initialise Taichi once: command-line flags win over the configuration's [run] values."""
     from . import runtime
     arch = args.arch or (cfg.run.arch if cfg is not None else "cpu")
@@ -107,7 +107,7 @@ def cmd_run(args):
 def _run_resolved(args, cfg, scenario_file, dumps: bool) -> int:
     """The run command once its configuration is resolved."""
 
-    rt = _init(args, cfg)
+    rt = init_runtime(args, cfg)
     from . import scenarios
     from .case import preset_banner, run_case, saved_config
     scen = scenarios.load_scenario(scenario_file) if scenario_file else _scenario(cfg)
@@ -144,7 +144,7 @@ def _run_resolved(args, cfg, scenario_file, dumps: bool) -> int:
 def _setup(args):
     """Resolved configuration, Taichi runtime and section: the common start of the model commands."""
     cfg = _resolve(args, _flag_sets(args))
-    _init(args, cfg)
+    init_runtime(args, cfg)
     return cfg, _section_from(cfg)
 
 
@@ -291,7 +291,7 @@ def cmd_mechanics(args):
     from . import beam
     from .params import preset
     p = preset(args.preset)
-    _init(args)
+    init_runtime(args)
     from . import scan
     section = scan.load_section(args.input, spacing_mm=args.spacing_mm)
     loads = p.loads
@@ -404,7 +404,7 @@ def cmd_export(args):
 
 
 def cmd_verify(args):
-    _init(args)
+    init_runtime(args)
     from . import verify
     rows = verify.error_table()
     print(verify.format_table(rows))

@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _bench(args) -> int:
     from . import format_report, run_all
-    cli._init(args)
+    cli.init_runtime(args)
     report = run_all(quick=args.quick, out=Path(args.out), include=args.only)
     print(format_report(report))
     return 0
