@@ -641,8 +641,12 @@ def _intact_count(ds) -> int:
     return _n_complete(t)
 
 
-def _copy(src, dest: Path, n: int) -> None:
-    """Write ``src`` with its first ``n`` time records into a new file ``dest`` (same schema, storage and attributes)."""
+def _copy(src, dest: Path, n: int, member: int | None = None, attrs: Mapping[str, Any] | None = None) -> None:
+    """Write ``src`` with its first ``n`` time records (and only ``member``, when given) into a new file ``dest``:
+    same schema, storage and attributes, ``attrs`` changed."""
+    take = {"time": slice(0, n)}
+    if member is not None:
+        take["member"] = slice(member, member + 1)
     tmp = dest.with_name(dest.name + ".part")
     dst = netCDF4.Dataset(tmp, "w", format="NETCDF4")
     try:
@@ -650,23 +654,23 @@ def _copy(src, dest: Path, n: int) -> None:
         for ds in (src, dst):       # the member labels' characters as stored, not decoded into strings
             ds.set_auto_chartostring(False)
         for name, dim in src.dimensions.items():
-            dst.createDimension(name, None if dim.isunlimited() else len(dim))
+            dst.createDimension(name, None if dim.isunlimited() else (1 if name in take else len(dim)))
         for name, v in src.variables.items():
             f = v.filters() or {}
             chunks = v.chunking()
+            if chunks not in ("contiguous", None):   # a chunk no larger than the member dimension it now has
+                chunks = [min(c, 1) if d == "member" and member is not None else c
+                          for c, d in zip(chunks, v.dimensions)]
             kw = {"zlib": bool(f.get("zlib")), "shuffle": bool(f.get("shuffle")),
                   "fletcher32": bool(f.get("fletcher32")), "complevel": int(f.get("complevel") or 4),
                   "chunksizes": None if chunks in ("contiguous", None) else chunks}
-            attrs = {a: v.getncattr(a) for a in v.ncattrs()}
-            w = dst.createVariable(name, v.dtype, v.dimensions, fill_value=attrs.pop("_FillValue", None), **kw)
-            w.setncatts(attrs)
-            if "time" in v.dimensions:
-                idx = tuple(slice(0, n) if d == "time" else slice(None) for d in v.dimensions)
-                if n:
-                    w[idx] = v[idx]
-            else:
-                w[...] = v[...]
-        dst.setncatts({a: src.getncattr(a) for a in src.ncattrs()})
+            var_attrs = {a: v.getncattr(a) for a in v.ncattrs()}
+            w = dst.createVariable(name, v.dtype, v.dimensions, fill_value=var_attrs.pop("_FillValue", None), **kw)
+            w.setncatts(var_attrs)
+            if n or "time" not in v.dimensions:
+                w[tuple(slice(0, n) if d == "time" else slice(None) for d in v.dimensions)] = \
+                    v[tuple(take.get(d, slice(None)) for d in v.dimensions)]
+        dst.setncatts({**{a: src.getncattr(a) for a in src.ncattrs()}, **dict(attrs or {})})
     finally:
         dst.close()
     os.replace(tmp, dest)
@@ -734,7 +738,6 @@ def export_member(path, member, dest) -> Path:
     Returns:
         ``dest``.
     """
-    import xarray as xr
     path, dest = Path(path), Path(dest)
     if dest.exists():
         raise BadInput(f"{str(dest)!r} exists; choose another file or remove it first")
@@ -750,12 +753,8 @@ def export_member(path, member, dest) -> Path:
     else:
         raise BadInput(f"no member {member!r} in {path.name}; its members are {', '.join(labels)} "
                        f"(or an index 0-{res.n_members - 1})")
-    with xr.open_dataset(path, decode_times=False) as ds:
-        one = ds.isel(member=[m]).load()
-    one.attrs["labels_json"] = json.dumps([labels[m]])
-    encoding = {name: {"_FillValue": None} for name in ("time", "member", "y", "z", "mask")}
-    encoding["member_label"] = {"dtype": "S1"}
-    one.to_netcdf(dest, encoding=encoding)
+    with res._dataset() as ds:
+        _copy(ds, dest, res.n_times, member=m, attrs={"labels_json": json.dumps([labels[m]])})
     return dest
 
 
@@ -794,8 +793,7 @@ def upgrade(path) -> Path:
     labels = old.attrs.get("labels_json") or None
     tmp = path.with_name(path.name + ".upgrade")
     writer = ResultWriter(tmp, old.section(), members, attrs, n_members=old.n_members, labels=labels,
-                          write_csv=False, _schema=({n: (udunits(u), ln) for n, (u, ln) in schema[0].items()},
-                                                    {n: (udunits(u), ln) for n, (u, ln) in schema[1].items()}))
+                          write_csv=False, _schema=schema)   # the writer spells the units as UDUNITS does
     try:
         for i, t in enumerate(old.times):
             writer.append(float(t), {n: old.field(n, i) for n in old.field_names},
