@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .case import configure, fbm_cap_of, resolve_scenario, resolve_section, set_strings
+from .config import configure, fbm_cap_of, resolve_scenario, resolve_section, set_strings
 from .errors import BadInput
 from .params import ModelParams
 from .units import DAYS_PER_YEAR

@@ -15,12 +15,12 @@ from the same inputs) are :mod:`taichi_bone.outdir`'s.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -33,70 +33,6 @@ from .simulation import Simulation, instability_bands
 from .units import DAYS_PER_YEAR
 
 
-# ---------------------------------------------------------------------------------------------- the case
-def set_strings(values: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
-    """``{"stimulus.kind": "tissue"}`` or ``["stimulus.kind=tissue"]`` as ``--set`` strings."""
-    if values is None:
-        return []
-    if isinstance(values, Mapping):
-        from .config import format_set
-        return [format_set(k, v) for k, v in values.items()]
-    if isinstance(values, str):
-        return [values]
-    return [str(v) for v in values]
-
-
-def configure(config=None, set: Mapping[str, Any] | Sequence[str] | None = None, **run_options):  # noqa: A002
-    """The resolved configuration: package defaults < ``config`` file < ``set`` < ``run_options``.
-
-    Args:
-        config: a TOML case file (path), or ``None``.
-        set: overrides ``{"section.key": value}`` (or ``"section.key=value"`` strings), as ``--set``.
-        run_options: ``[run]`` keys given directly, e.g. ``scan="elderly"``, ``spacing_mm=1.6``,
-            ``duration_years=10``; ``None`` values are ignored.
-
-    Returns:
-        A :class:`~taichi_bone.config.ResolvedConfig`.
-    """
-    from . import config as config_mod
-    sets = set_strings(set) + set_strings({f"run.{k}": v for k, v in run_options.items() if v is not None})
-    return config_mod.resolve(file=config, sets=sets)
-
-
-def resolve_scenario(cfg, scenario=None):
-    """The scenario of a run: ``scenario`` (a name, a TOML file or a :class:`~taichi_bone.scenarios.Scenario`),
-    else the case's ``[scenario]`` table, else ``run.scenario``; baseline and osteoporosis last
-    ``run.duration_years``."""
-    from . import scenarios
-    if isinstance(scenario, scenarios.Scenario):
-        return scenario
-    if scenario is None and cfg.scenario:
-        return scenarios.Scenario.from_dict(cfg.scenario)
-    scen = scenarios.load_scenario(scenario if scenario is not None else cfg.run.scenario)
-    if scen.name in ("baseline", "osteoporosis"):
-        scen = scen.with_duration(cfg.run.duration_years * DAYS_PER_YEAR)
-    return scen
-
-
-def resolve_section(cfg, scan=None):
-    """The section to simulate: ``scan`` (a :class:`~taichi_bone.section.Section`, a bundled name, an image or
-    an fbm grid), else ``run.scan``, on the grid ``run.spacing_mm``."""
-    from . import scan as scan_mod
-    from .section import Section
-    if isinstance(scan, Section):
-        return scan
-    name = str(scan) if scan is not None else cfg.run.scan
-    if name in scan_mod.PRESETS:
-        return scan_mod.bundled_section(name, spacing_mm=cfg.run.spacing_mm)
-    return scan_mod.load_section(name, spacing_mm=cfg.run.spacing_mm)
-
-
-def fbm_cap_of(cfg) -> float | None:
-    """The cap on the initial fbm of a configuration (``None``: no cap, ``run.fbm_cap = 1``)."""
-    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
-
-
-# ---------------------------------------------------------------------------------------------- the run
 def progress_bar(total_days: float, enabled: bool, desc: str, start_day: float = 0.0):
     """A tqdm bar in years and its ``update(t_day, duration)`` callback; ``(None, no-op)`` when disabled.
 
@@ -231,8 +167,7 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
     if resume:
         writer = results.ResultWriter.resume(nc_path)
     else:
-        stored = Section(fbm=section.fbm, spacing_mm=section.spacing_mm, y0_mm=section.y0_mm, z0_mm=section.z0_mm,
-                         meta=outdir.portable_meta(section.meta, out))
+        stored = dataclasses.replace(section, meta=outdir.portable_meta(section.meta, out))   # no machine paths
         writer = results.ResultWriter(nc_path, stored, members=member_vars, attrs=attrs, labels=sim.labels)
         writer.set_static({"fbm0": section.scatter(sim.fbm0),
                            "psi0_micro_GPa": section.scatter(sim.psi0[0]["micro"]),
@@ -304,8 +239,6 @@ def saved_config(cfg, scenario: Scenario, out, runtime_info: Mapping | None, par
     the thread count asked for (``--threads``, the configuration or the environment; 0: all cores, and the
     provenance records how many ran), a scan file relative to the result folder, and no output folder of this
     machine (a rerun writes where its own ``--out`` says)."""
-    import dataclasses
-
     from .config import RunOptions
     from .scan import PRESETS
     rt = dict(runtime_info or {})

@@ -60,18 +60,18 @@ def _flag_sets(args, flags=(*CASE_FLAGS, ("scenario", "run.scenario"), ("out", "
 
 def _section_from(cfg):
     """The section to simulate (run.scan), as the Python API resolves it."""
-    from .case import resolve_section
+    from .config import resolve_section
     return resolve_section(cfg)
 
 
 def _scenario(cfg):
     """The case's scenario ([scenario] table or run.scenario), as the Python API resolves it."""
-    from .case import resolve_scenario
+    from .config import resolve_scenario
     return resolve_scenario(cfg)
 
 
 def _cap(cfg):
-    from .case import fbm_cap_of
+    from .config import fbm_cap_of
     return fbm_cap_of(cfg)
 
 
@@ -106,7 +106,6 @@ def cmd_run(args):
 
 def _run_resolved(args, cfg, scenario_file, dumps: bool) -> int:
     """The run command once its configuration is resolved."""
-
     rt = init_runtime(args, cfg)
     from . import scenarios
     from .case import preset_banner, run_case, saved_config

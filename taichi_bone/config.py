@@ -29,6 +29,7 @@ import platform
 import re
 import subprocess
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -47,12 +48,17 @@ __all__ = [
     "KeyRow",
     "ResolvedConfig",
     "RunOptions",
+    "configure",
     "describe_keys",
+    "fbm_cap_of",
     "format_config_table",
     "format_set",
     "parse_set",
     "provenance",
     "resolve",
+    "resolve_scenario",
+    "resolve_section",
+    "set_strings",
     "update_readme_table",
 ]
 
@@ -340,6 +346,71 @@ def resolve(file=None, sets=(), *, text: str | None = None) -> ResolvedConfig:
     run_values["preset"] = preset_name
     run = RunOptions(**run_values)
     return ResolvedConfig(params=params, run=run, scenario=validate_scenario(scenario))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A case's configuration, scenario and section, as the command line and the API resolve them
+# ----------------------------------------------------------------------------------------------------------
+
+def set_strings(values: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
+    """``{"stimulus.kind": "tissue"}`` or ``["stimulus.kind=tissue"]`` as ``--set`` strings."""
+    if values is None:
+        return []
+    if isinstance(values, Mapping):
+        return [format_set(k, v) for k, v in values.items()]
+    if isinstance(values, str):
+        return [values]
+    return [str(v) for v in values]
+
+
+def configure(config=None, set: Mapping[str, Any] | Sequence[str] | None = None, **run_options):  # noqa: A002
+    """The resolved configuration: package defaults < ``config`` file < ``set`` < ``run_options``.
+
+    Args:
+        config: a TOML case file (path), or ``None``.
+        set: overrides ``{"section.key": value}`` (or ``"section.key=value"`` strings), as ``--set``.
+        run_options: ``[run]`` keys given directly, e.g. ``scan="elderly"``, ``spacing_mm=1.6``,
+            ``duration_years=10``; ``None`` values are ignored.
+
+    Returns:
+        A :class:`~taichi_bone.config.ResolvedConfig`.
+    """
+    sets = set_strings(set) + set_strings({f"run.{k}": v for k, v in run_options.items() if v is not None})
+    return resolve(file=config, sets=sets)
+
+
+def resolve_scenario(cfg, scenario=None):
+    """The scenario of a run: ``scenario`` (a name, a TOML file or a :class:`~taichi_bone.scenarios.Scenario`),
+    else the case's ``[scenario]`` table, else ``run.scenario``; baseline and osteoporosis last
+    ``run.duration_years``."""
+    from . import scenarios
+    if isinstance(scenario, scenarios.Scenario):
+        return scenario
+    if scenario is None and cfg.scenario:
+        return scenarios.Scenario.from_dict(cfg.scenario)
+    scen = scenarios.load_scenario(scenario if scenario is not None else cfg.run.scenario)
+    if scen.name in ("baseline", "osteoporosis"):
+        from .units import DAYS_PER_YEAR
+        scen = scen.with_duration(cfg.run.duration_years * DAYS_PER_YEAR)
+    return scen
+
+
+def resolve_section(cfg, scan=None):
+    """The section to simulate: ``scan`` (a :class:`~taichi_bone.section.Section`, a bundled name, an image or
+    an fbm grid), else ``run.scan``, on the grid ``run.spacing_mm``."""
+    from . import scan as scan_mod
+    from .section import Section
+    if isinstance(scan, Section):
+        return scan
+    name = str(scan) if scan is not None else cfg.run.scan
+    if name in scan_mod.PRESETS:
+        return scan_mod.bundled_section(name, spacing_mm=cfg.run.spacing_mm)
+    return scan_mod.load_section(name, spacing_mm=cfg.run.spacing_mm)
+
+
+def fbm_cap_of(cfg) -> float | None:
+    """The cap on the initial fbm of a configuration (``None``: no cap, ``run.fbm_cap = 1``)."""
+    return None if cfg.run.fbm_cap >= 1.0 else cfg.run.fbm_cap
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -86,4 +86,4 @@ def test_the_check_sees_function_level_imports():
     """The layering counts an import inside a function as an import: hiding one there does not pass."""
     mods = modules()
     assert ("taichi_bone.bench.probe", "taichi_bone.cli") in imports(mods)     # inside probe.main
-    assert ("taichi_bone.study.spec", "taichi_bone.case") in imports(mods)     # inside _base_scenario
+    assert ("taichi_bone.cli", "taichi_bone.case") in imports(mods)           # inside _run_resolved

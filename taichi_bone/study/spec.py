@@ -175,13 +175,11 @@ def _scenario_entry(item, base: config.ResolvedConfig, where: str) -> Scenario:
             raise BadInput(f"{where}: {exc}") from None
     if not isinstance(item, str):
         raise BadInput(f"{where} must be a scenario name, a scenario file or a table, got {item!r}")
-    from ..case import resolve_scenario  # baseline and osteoporosis last the base case's run.duration_years
-    return resolve_scenario(base, item)
+    return config.resolve_scenario(base, item)   # baseline and osteoporosis last the base case's duration_years
 
 
 def _base_scenario(base: config.ResolvedConfig) -> Scenario:
-    from ..case import resolve_scenario
-    return resolve_scenario(base)
+    return config.resolve_scenario(base)
 
 
 def _check_factor_ranges(design: Design, base_text: str, sets) -> None:
