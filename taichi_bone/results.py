@@ -137,6 +137,11 @@ def _room_for(folder: Path, nbytes: int) -> tuple[bool, int]:
     return free >= nbytes, free
 
 
+def history_entry(action: str) -> str:
+    """One line of a file's CF ``history``: the UTC time and what taichi-bone did (``"created"``)."""
+    return f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} {action} by taichi-bone"
+
+
 def ascii_text(text: str) -> str:
     """``text`` in ASCII: the package's symbols spelled out (``§`` -> ``Sec.``), anything else ``\\x``-escaped.
 
@@ -309,7 +314,7 @@ class ResultWriter:
         ds.taichi_bone_layout = np.int32(LAYOUT)
         if "title" not in attrs:
             ds.title = "taichi-bone femur mid-shaft remodelling run (Lerebours et al. 2016)"
-        ds.history = f"{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} created by taichi-bone"
+        ds.history = history_entry("created")
         ds.spacing_mm = float(section.spacing_mm)
         ds.y0_mm, ds.z0_mm = float(section.y0_mm), float(section.z0_mm)
         ds.section_meta_json = json.dumps(section.meta, default=_json_default)
@@ -800,8 +805,7 @@ def upgrade(path) -> Path:
                           {n: old.series(n)[:, i] for n in old.series_names})
         for name, (a, units) in static.items():
             writer.set_static({name: a}, {name: units})
-        writer.set_attrs(history=f"{history}\n{_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} "
-                                 f"upgraded to results layout {LAYOUT} by taichi-bone")
+        writer.set_attrs(history=f"{history}\n{history_entry(f'upgraded to results layout {LAYOUT}')}")
     finally:
         writer.close()
     os.replace(path, kept)

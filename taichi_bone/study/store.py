@@ -15,7 +15,6 @@ Layout of ``DIR``:
 from __future__ import annotations
 
 import csv
-import datetime as _dt
 import json
 import os
 import re
@@ -168,9 +167,8 @@ def nc_name(column: str) -> str:
 
 
 def _cf_attrs(study, title: str) -> dict:
-    from ..results import ascii_text
-    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    return {"Conventions": "CF-1.8", "title": ascii_text(title), "history": f"{stamp} created by taichi-bone",
+    from ..results import ascii_text, history_entry
+    return {"Conventions": "CF-1.8", "title": ascii_text(title), "history": history_entry("created"),
             "design": study.design.method, "study_toml": ascii_text(study.text)}
 
 
