@@ -47,6 +47,7 @@ def check_png(path, min_hw=(100, 100)):
     return img
 
 
+@pytest.mark.slow
 def test_dump_result_pngs_and_gifs(run_file, tmp_path):
     path, _ = run_file
     paths = fielddump.dump_result(path, tmp_path / "pics", member=1)
@@ -63,6 +64,7 @@ def test_dump_result_pngs_and_gifs(run_file, tmp_path):
     assert np.abs(gif[0].astype(int) - gif[-1].astype(int)).sum() > 0
 
 
+@pytest.mark.slow
 def test_gif_frames_share_one_palette_and_match_the_pngs(run_file, tmp_path):
     """make_gif maps every frame to one palette: each frame is within a few levels of its PNG, and a colour
     keeps its colour from frame to frame."""
@@ -96,6 +98,7 @@ def test_snapshot_dumper_fixed_limits_and_last_frame(tmp_path):
     assert len(d.frames["fbm"]) == 3 and all(check_png(p) is not None for p in d.frames["fbm"])
 
 
+@pytest.mark.slow
 def test_background_pictures_are_the_foreground_bytes(tmp_path):
     """The dumper's background processes write byte-identical PNGs and GIFs to drawing in the calling process."""
     sec = disk_section()
@@ -141,6 +144,7 @@ def test_an_unfinished_dumper_lets_its_processes_go(tmp_path):
     assert (tmp_path / "fbm" / "fbm_0000.png").exists() and not list(tmp_path.glob("*.gif"))
 
 
+@pytest.mark.slow
 def test_picture_processes_started_ahead_are_taken_or_let_go(tmp_path):
     """Processes started ahead (the run command's first step) are the ones the next dumper draws with; those no
     dumper takes exit with the interpreter, leaving none behind."""
@@ -251,6 +255,7 @@ def test_viewer_widgets_on_an_agg_figure(run_file):
     assert np.nanmax(np.abs(prof - (-0.9 * np.exp(-730 / 500)))) < 1e-12
 
 
+@pytest.mark.slow
 def test_view_headless_writes_pictures(run_file, tmp_path, monkeypatch):
     path, _ = run_file
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -260,6 +265,7 @@ def test_view_headless_writes_pictures(run_file, tmp_path, monkeypatch):
     assert (tmp_path / "headless" / "fbm.gif").is_file()
 
 
+@pytest.mark.slow
 def test_every_paper_figure(run_file, tmp_path):
     path, sec = run_file
     f = np.linspace(0, 1, 21)

@@ -98,6 +98,7 @@ def _assert_bitwise_equal(a_path, b_path):
         assert a[name].tobytes() == b[name].tobytes(), f"{name} differs"
 
 
+@pytest.mark.slow
 def test_a_run_is_bit_for_bit_the_same_at_1_2_and_4_threads(tmp_path):
     """What the package promises on one machine (docs/taichi.md, "Reproducibility")."""
     for n in (1, 2, 4):

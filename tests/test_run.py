@@ -88,6 +88,7 @@ def test_main_job_writes_field_pictures_and_gif(tmp_path):
     assert pngs and iio.imread(pngs[0]).shape[0] > 100
 
 
+@pytest.mark.slow
 def test_figures_quick(tmp_path):
     rc = cli.main(["figures", "--quick", "--spacing-mm", "1.6", "--out", str(tmp_path), "--quiet"])
     assert rc == 0
