@@ -27,6 +27,7 @@ from .case import Case, resolve_case
 from .config import configure, override_layers
 from .errors import BadInput
 from .params import ModelParams
+from .treatments.registry import DRUGS
 from .units import DAYS_PER_YEAR
 
 __all__ = ["Case", "RunResult", "StudyResult", "calibrate", "configure", "resolve_case", "run", "run_study"]
@@ -34,7 +35,7 @@ __all__ = ["Case", "RunResult", "StudyResult", "calibrate", "configure", "resolv
 #: what ``calibrate`` fits, and where the fitted value goes in the parameters
 CALIBRATIONS = {"pth": ("hormones", "PTH_osteoporosis_pM"),
                 **{f"kappa-{kind.name}": ("stimulus", kind.kappa_field) for kind in stimulus.COUPLED},
-                "denosumab": ("drugs", "denosumab_accessibility")}
+                **{name: ("drugs", drug.member_key) for name, drug in DRUGS.items() if drug.member_key}}
 
 
 @dataclass
@@ -141,11 +142,12 @@ def calibrate(what: str = "pth", *, config=None, set=None, params: ModelParams |
 
     Args:
         what: ``"pth"`` (P_PTH^OP: 1 % loss in the first year without feedback), ``"kappa-micro"`` or
-            ``"kappa-tissue"`` (κ: 1.8 % loss in 6 months of disuse), ``"denosumab"`` (the accessibility χ:
-            +3 % bone area against the untreated arm after 3 years of denosumab; docs/treatments.md §8).
+            ``"kappa-tissue"`` (κ: 1.8 % loss in 6 months of disuse), ``"denosumab"`` (the accessibility χ) or
+            ``"zoledronate"`` (E_max): +3 % bone area against the untreated arm after 3 years of the drug;
+            docs/treatments.md §8.
         config, set, scan, spacing_mm, fbm_cap: as for :func:`run`.
         params: the parameters to start from (default: the configuration's).
-        target: the target loss (or, for ``"denosumab"``, gain) as a fraction (default 0.01, 0.018 or 0.03).
+        target: the target loss (or, for a drug, gain) as a fraction (default 0.01, 0.018 or 0.03).
         window_days: the calibration window (default 365 or 182.5 days).
         method: ``"auto"``, ``"batched"`` or ``"sequential"`` (see ``taichi-bone calibrate --help``).
         case: a resolved :class:`~taichi_bone.case.Case` instead of ``config``, ``set``, ``scan``, ``spacing_mm``
@@ -173,12 +175,12 @@ def calibrate(what: str = "pth", *, config=None, set=None, params: ModelParams |
     kw = {k: v for k, v in (("target_loss", target), ("window_days", window_days)) if v is not None}
     if what == "pth":
         r = calibration.calibrate_pth(case, method=method, **kw)
-    elif what == "denosumab":
+    elif what in DRUGS:
         if window_days is not None:
-            raise BadInput("the denosumab calibration has no window_days (it compares the arms after 3 years of "
+            raise BadInput(f"the {what} calibration has no window_days (it compares the arms after 3 years of "
                            "treatment); leave it out")
-        r = calibration.calibrate_denosumab(case, method=method,
-                                            **({"target_gain": target} if target is not None else {}))
+        r = calibration.calibrate_drug(case, what, method=method,
+                                       **({"target_gain": target} if target is not None else {}))
     else:
         r = calibration.calibrate_kappa(case, kind=what.split("-", 1)[1], method=method, **kw)
     sec, key = CALIBRATIONS[what]

@@ -4,8 +4,8 @@
   feedback (κ = λ = 0).
 * κ (per stimulus kind) such that 6 months at 0.2 loads lose 1.8 % of the total bone area.
 * The λ study: the gain of bone area over 6 months of reloading after 6 months of disuse.
-* The denosumab accessibility χ such that 3 years of denosumab after 20 years of osteoporosis leave the total
-  bone area 3 % above the untreated arm (docs/treatments.md §8).
+* The denosumab accessibility χ, and zoledronate's E_max, such that 3 years of the drug after 20 years of
+  osteoporosis leave the total bone area 3 % above the untreated arm (docs/treatments.md §8).
 
 Each calibration is a 1-D monotone root find. The batched method evaluates K candidates in the
 same kernel launches (one ensemble run per round) and narrows the bracket by K each round; the
@@ -18,6 +18,7 @@ target and the method used.
 """
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -31,6 +32,7 @@ from .params import PRESET_NOTES, ModelParams
 from .scenarios import HALF_YEAR, YEAR, Scenario
 from .simulation import Simulation
 from .treatments import Treatment
+from .treatments.registry import DRUGS
 
 
 @dataclass
@@ -192,42 +194,49 @@ def calibrate_kappa(case: Case, kind: str = "micro", target_loss: float = 0.018,
                 relative_tol=rtol)
 
 
-def calibrate_denosumab(case: Case, target_gain: float = 0.03, years_before: float = 20.0, years_on: int = 3,
-                        rtol: float = 1e-3, method: str = "auto", per_round: int = 6,
-                        search: Sequence[float] = (1e-5, 0.5)) -> CalibrationResult:
-    """Fit the denosumab accessibility χ (``drugs.denosumab_accessibility``) so that ``years_on`` years of 60 mg
-    every 6 months, after ``years_before`` years of osteoporosis, leave the total bone area ``target_gain`` above
-    the untreated arm (docs/treatments.md §8: +3 %, between the diaphyseal 1/3 radius and the volume part of the
-    femoral cortical mass gain). The untreated arm (χ = 0) runs in the same ensemble as every candidate.
+def calibrate_drug(case: Case, drug: str, target_gain: float = 0.03, years_before: float = 20.0,
+                   years_on: int = 3, rtol: float = 1e-3, method: str = "auto", per_round: int = 6,
+                   search: Sequence[float] | None = None) -> CalibrationResult:
+    """Fit the ``drug``'s ``member_key`` parameter (denosumab: the accessibility χ; zoledronate: E_max) so that
+    ``years_on`` years of its labelled regimen (the registry's reference dose and interval), after ``years_before`` years of osteoporosis, leave the total
+    bone area ``target_gain`` above the untreated arm (docs/treatments.md §8: +3 % for both, whose total hip gains
+    against placebo at 3 years are the same). The untreated arm (the parameter at 0) runs in the same ensemble as
+    every candidate.
 
     Args:
         case: the geometry, the cap on its initial fbm and the parameters (its first member: the preset and its
             mechanical feedback, kept as they are).
-        target_gain: treated over untreated bone area, minus 1, at the end of treatment.
+        drug: a drug of the registry with a ``member_key``.
+        target_gain: treated over untreated bone area, minus 1, ``years_on`` years after the first dose.
         years_before, years_on: osteoporosis before treatment [year]; years of treatment (whole years).
         rtol: relative bracket width at which to stop.
         method, per_round: as :func:`calibrate_pth`.
-        search: the range of χ searched.
+        search: the range of the parameter searched (default the drug's ``member_range``).
     """
+    fitted = sorted(name for name, d in DRUGS.items() if d.member_key)
+    if drug not in fitted:
+        raise BadInput(f"no calibration for drug {drug!r}; use one of {fitted}")
     if not (0 < target_gain < 1):
         raise BadInput(f"target gain must be a fraction in (0, 1), got {target_gain!r} (3 % is 0.03)")
     if not (isinstance(years_on, int) and years_on >= 1 and years_before >= 0):
         raise BadInput(f"years_on = {years_on!r} must be a whole number of years >= 1 and years_before >= 0")
+    d = DRUGS[drug]
     start, end = years_before * YEAR, (years_before + years_on) * YEAR
-    scenario = Scenario("denosumab-calibration", end, PTH_pM=((0.0, "osteoporosis"),), output_every_days=end,
-                        treatments=(Treatment("denosumab", 60.0, HALF_YEAR, first_dose_day=start,
-                                              doses=2 * years_on),))
+    doses = math.ceil(years_on * YEAR / d.reference_interval_days - 1e-9)    # every dose before the end
+    scenario = Scenario(f"{drug}-calibration", end, PTH_pM=((0.0, "osteoporosis"),), output_every_days=end,
+                        treatments=(Treatment(drug, d.reference_dose_mg, d.reference_interval_days,
+                                              first_dose_day=start, doses=doses),))
 
     def evaluate(values):
-        chis = [0.0, *(float(v) for v in np.atleast_1d(values))]
-        members = [case.params.with_values(drugs={"denosumab_accessibility": c}) for c in chis]
+        members = [case.params.with_values(drugs={d.member_key: c}) for c in [0.0, *map(float, np.atleast_1d(values))]]
         area = Simulation(case.derived(members, scenario)).run().area_at(end)
         return area[1:] / area[0] - 1.0
 
-    return _fit("denosumab_accessibility", "-", evaluate, target_gain, 0.0, tuple(search), 0.0, method, per_round,
-                case.params, case.params.stimulus.kind, end - start,
+    return _fit(d.member_key, "-", evaluate, target_gain, 0.0, tuple(search or d.member_range), 0.0, method,
+                per_round, case.params, case.params.stimulus.kind, end - start,
                 f"total bone area {100 * target_gain:g} % above the untreated arm after {years_on} years of "
-                f"denosumab 60 mg every 6 months, from year {years_before:g} of osteoporosis", relative_tol=rtol)
+                f"{drug} {d.reference_dose_mg:g} mg every {d.reference_interval_days:g} days ({doses} doses), from "
+                f"year {years_before:g} of osteoporosis", relative_tol=rtol)
 
 
 def _check_target(target_loss, window_days):

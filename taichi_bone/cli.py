@@ -471,7 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dumps", action="store_true", help="do not write field PNGs and the GIF")
 
     p = add("calibrate", cmd_calibrate, "Calibrate P_PTH^OP (1 %%/yr loss), kappa (1.8 %% in 6 months of disuse), "
-                                        "the denosumab accessibility (+3 %% bone area after 3 years of treatment) "
+                                        "a drug's constant (denosumab's accessibility, zoledronate's E_max: +3 %% "
+                                        "bone area after 3 years of treatment) "
                                         "or run the lambda study; writes calibration_*.json.", (common, cfgp))
     p.add_argument("what", choices=[*calibrations(), "all"])
     p.add_argument("--out", default="results/calibration")

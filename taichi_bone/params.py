@@ -183,6 +183,11 @@ DENOSUMAB_ACCESSIBILITY_FITTED = 4.376e-5
 #: the published site-specific accessibility χ_den (Martínez-Reina & Pivonka 2019, fitted there for trabecular
 #: bone): the consistent preset keeps it, since no χ reaches the fit's target there
 DENOSUMAB_ACCESSIBILITY_PUBLISHED = 0.012
+#: zoledronate's E_max, the largest relative increase of osteoclast apoptosis, fitted by ``taichi-bone calibrate
+#: zoledronate`` on the bundled young section at 0.8 mm, micro stimulus (docs/treatments.md §8: +3 % bone area against
+#: the untreated arm after three yearly infusions), in the paper and the consistent preset; one doubling (1) was
+#: assumed before the fit and gained about fourteen times the target in the paper preset
+ZOLEDRONATE_MAX_EFFECT_FITTED = {"paper": 0.02490, "consistent": 2.898}
 
 
 @dataclass(frozen=True)
@@ -193,6 +198,9 @@ class DrugParams(_Checked):
     denosumab_accessibility: float = param(DENOSUMAB_ACCESSIBILITY_FITTED, "-", "χ_den",
                                            "[F] taichi-bone calibrate denosumab (+3 % in 3 years; micro); "
                                            "consistent: 0.012 [X] Martínez-Reina & Pivonka 2019", **NONNEG)
+    zoledronate_max_effect: float = param(ZOLEDRONATE_MAX_EFFECT_FITTED["paper"], "-", "E_max",
+                                          "[F] taichi-bone calibrate zoledronate (+3 % in 3 years; micro); "
+                                          "consistent: 2.898 [F]", **NONNEG)
 
 
 @dataclass(frozen=True)
@@ -262,7 +270,8 @@ PRESETS: dict[str, ModelParams] = {
         bone=BoneParams(s_f=1.0),
         stimulus=StimulusParams(kappa_micro_pM_per_day=1.07e4, kappa_tissue_pM_per_day=1.53e4),
         hormones=HormoneParams(PTH_osteoporosis_pM=8.24),
-        drugs=DrugParams(denosumab_accessibility=DENOSUMAB_ACCESSIBILITY_PUBLISHED),
+        drugs=DrugParams(denosumab_accessibility=DENOSUMAB_ACCESSIBILITY_PUBLISHED,
+                         zoledronate_max_effect=ZOLEDRONATE_MAX_EFFECT_FITTED["consistent"]),
     ),
 }
 

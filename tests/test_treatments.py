@@ -130,8 +130,12 @@ def test_knot_values_are_interval_means_and_neutral_outside():
     k = 3
     a, b = c.knots_day[k], c.knots_day[k + 1]
     fine = np.linspace(a, b, 2001)
-    exact = zol.oca_apoptosis_factor(zol.bone_bound_mg([50.0], 5.0, fine)).mean()
-    assert c.slots_at(0.5 * (a + b))["oca_apoptosis_factor"] == pytest.approx(exact, rel=1e-6)
+    B = zol.bone_bound_mg([50.0], 5.0, fine)
+    for member in (PAPER, PAPER.with_values(drugs={"zoledronate_max_effect": 0.37})):
+        exact = zol.oca_apoptosis_factor(B, member.drugs.zoledronate_max_effect).mean()
+        assert c.slots_at(0.5 * (a + b), member)["oca_apoptosis_factor"] == pytest.approx(exact, rel=1e-6)
+    # E_max = 0 is no effect at all
+    assert c.slots_at(0.5 * (a + b), PAPER.with_values(drugs={"zoledronate_max_effect": 0.0})) == c.slots_at(49.0)
     assert np.all(np.diff(c.knots_day) <= treatments.get("zoledronate").knot_days + 1e-9)
 
 
@@ -489,25 +493,29 @@ def test_each_member_takes_its_own_accessibility(tiny):
 
 
 @pytest.mark.slow
-def test_the_accessibility_fit_reaches_its_target(tiny):
+@pytest.mark.parametrize("drug, key, above", [("denosumab", "denosumab_accessibility", 0.012),
+                                              ("zoledronate", "zoledronate_max_effect", 1.0)])
+def test_a_drug_fit_reaches_its_target(tiny, drug, key, above):
     from taichi_bone import calibration
-    r = calibration.calibrate_denosumab(Case(tiny, PAPER, scenarios.baseline()), target_gain=0.03, years_before=1.0,
-                                        years_on=1)
-    assert r.quantity == "denosumab_accessibility" and 0 < r.fitted < 0.012
+    r = calibration.calibrate_drug(Case(tiny, PAPER, scenarios.baseline()), drug, target_gain=0.03,
+                                   years_before=1.0, years_on=1)
+    # the published χ and the assumed E_max both over-respond in the paper preset
+    assert r.quantity == key and 0 < r.fitted < above
     assert abs(r.achieved - 0.03) < 1e-4
     # an unreachable target is one sentence, not a SciPy error
     with pytest.raises(BadInput, match="not bracketed"):
-        calibration.calibrate_denosumab(Case(tiny, params.preset("consistent"), scenarios.baseline()),
-                                        target_gain=0.5, years_before=1.0,
-                                        years_on=1)
+        calibration.calibrate_drug(Case(tiny, params.preset("consistent"), scenarios.baseline()), "denosumab",
+                                   target_gain=0.5, years_before=1.0, years_on=1)
 
 
 def test_the_accessibility_fit_refuses_bad_targets():
     from taichi_bone import calibration
     with pytest.raises(BadInput, match="fraction in"):
-        calibration.calibrate_denosumab(None, target_gain=3.0)
+        calibration.calibrate_drug(None, "denosumab", target_gain=3.0)
     with pytest.raises(BadInput, match="whole number of years"):
-        calibration.calibrate_denosumab(None, years_on=2.5)
+        calibration.calibrate_drug(None, "denosumab", years_on=2.5)
+    with pytest.raises(BadInput, match="no calibration for drug"):
+        calibration.calibrate_drug(None, "teriparatide")
 
 
 @pytest.mark.slow

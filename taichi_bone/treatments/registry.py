@@ -60,16 +60,18 @@ class Drug:
             ``knot_change`` the largest spacing.
         pk_step_days: largest step of the host PK grid [day].
         serum: ``serum(dose_days, dose_mg, body_weight_kg, grid_day) -> (G,)`` serum concentration [ng/mL].
-        effect: ``effect(dose_days, dose_mg, body_weight_kg, grid_day, serum) -> (G,)`` the slot's value (for a
-            summed slot: per unit of ``member_scale``).
+        effect: ``effect(dose_days, dose_mg, body_weight_kg, grid_day, serum) -> (G,)`` the slot's value per unit
+            of ``member_key``.
         reference_dose_mg, reference_interval_days: the labelled regimen (docs and scenarios).
-        member_scale: ``member_scale(params) -> float``, the factor on a summed slot from a member's
-            :class:`~taichi_bone.params.ModelParams` (denosumab: the accessibility χ); None: 1.
+        member_key: the ``[drugs]`` parameter (:class:`~taichi_bone.params.DrugParams`) that is the member's
+            factor on the effect (denosumab: the accessibility χ; zoledronate: E_max), fitted by ``taichi-bone
+            calibrate DRUG``; for a product slot it scales the effect's distance from 1; None: 1, no calibration.
+        member_range: the range of ``member_key`` the calibration searches.
         knot_change: a piecewise *linear* slot (a RANKL sink only: the cell kernel ramps it within its steps) on
             :func:`linear_knots`: the chords between knots stay within ``knot_change`` of ``1 + slot`` (a member
-            whose ``member_scale`` is ``knot_member_scale``), knots at most ``knot_days`` apart [-]; None: piecewise
+            whose ``member_key`` is ``knot_member_scale``), knots at most ``knot_days`` apart [-]; None: piecewise
             constant, a knot every ``knot_days``.
-        knot_member_scale: the ``member_scale`` the linear knots are placed for (denosumab: the published χ, above
+        knot_member_scale: the value of ``member_key`` the linear knots are placed for (denosumab: the published χ, above
             the fitted one, so that the knots are fine enough for every member of an ensemble).
     """
 
@@ -82,7 +84,8 @@ class Drug:
     effect: Callable
     reference_dose_mg: float
     reference_interval_days: float
-    member_scale: Callable | None = None
+    member_key: str | None = None
+    member_range: tuple[float, float] = (1e-6, 10.0)
     knot_change: float | None = None
     knot_member_scale: float = 1.0
 
@@ -100,15 +103,16 @@ DRUGS: dict[str, Drug] = {
         pk_step_days=denosumab.PK_STEP_DAYS, serum=denosumab.serum_ng_per_mL,
         effect=lambda days, mg, bw, grid, c: denosumab.rankl_sink(c, 1.0),
         reference_dose_mg=60.0, reference_interval_days=182.5,
-        member_scale=lambda p: p.drugs.denosumab_accessibility, knot_change=DENOSUMAB_KNOT_CHANGE,
+        member_key="denosumab_accessibility", member_range=(1e-5, 0.5), knot_change=DENOSUMAB_KNOT_CHANGE,
         knot_member_scale=DENOSUMAB_ACCESSIBILITY_PUBLISHED),
     "zoledronate": Drug(
         "zoledronate", "bisphosphonate, i.v.: plasma + skeletal depot, osteoclast apoptosis up (label PK; PD [A])",
         "oca_apoptosis_factor", knot_days=30.0, pk_step_days=0.25,
         serum=zoledronate.serum_ng_per_mL,
         effect=lambda days, mg, bw, grid, c: zoledronate.oca_apoptosis_factor(
-            zoledronate.bone_bound_mg(days, mg, grid)),
-        reference_dose_mg=5.0, reference_interval_days=365.0),
+            zoledronate.bone_bound_mg(days, mg, grid), 1.0),
+        reference_dose_mg=5.0, reference_interval_days=365.0,
+        member_key="zoledronate_max_effect", member_range=(1e-4, 10.0)),
 }
 
 
@@ -141,7 +145,7 @@ class Course:
         knots_day: ``(N,)`` sorted knot times [day] where some effect changes; the effects are constant (or
             linear) on ``[knots[k], knots[k+1])``.
         effects: ``{drug: (N,)}`` each drug given: the mean of its effect over each knot interval, or for a drug
-            with ``knot_change`` its value at each knot (for a summed slot per unit of the drug's ``member_scale``).
+            with ``knot_change`` its value at each knot (per unit of the drug's ``member_key``).
         rates: ``{drug: (N,)}`` each drug with ``knot_change``: the slope of its effect on each knot interval
             [1/day] (the effect is ``effects[k] + rates[k]·(t − knots[k])`` there).
     """
@@ -172,7 +176,7 @@ class Course:
             if SLOTS[drug.slot].combine == "sum":
                 out[drug.slot] += _scale(drug, params) * value
             else:
-                out[drug.slot] *= value
+                out[drug.slot] *= 1.0 + _scale(drug, params) * (value - 1.0)
         return out
 
     def rates_at(self, t_day: float, params=None) -> dict[str, float]:
@@ -201,8 +205,8 @@ def _knot_days(days: np.ndarray, duration_days: float) -> np.ndarray:
 
 
 def _scale(drug: Drug, params) -> float:
-    # the member's factor on a summed slot (denosumab: its χ), the paper preset's without params
-    return 1.0 if drug.member_scale is None else drug.member_scale(params or ModelParams())
+    # the member's factor on the effect (denosumab: its χ; zoledronate: its E_max), the paper preset's without params
+    return 1.0 if drug.member_key is None else getattr((params or ModelParams()).drugs, drug.member_key)
 
 
 def _grid(points: Sequence[np.ndarray], start: float, end: float, step: float) -> np.ndarray:

@@ -11,8 +11,9 @@ with k from the early plasma half-life t½α = 0.24 h and the plasma volume V = 
 CL = 5.04 L/h; f_u = 0.39 is the fraction of the dose in the urine within 24 h (zoledronic acid label: triphasic
 decline with t½α 0.24 h, t½β 1.87 h, t½γ 146 h; 39 ± 16 % of the dose in the urine in 24 h, the rest bound to bone;
 total clearance 5.04 ± 2.5 L/h). The later plasma phases (β, γ) are the slow release from bone at very low
-concentrations and are left out of the serum curve. Release from bone, k_rel, and the PD constants E_max, EC50 are
-assumptions [A], not calibrated (docs/treatments.md §3). The equations are linear, so the solution is the closed
+concentrations and are left out of the serum curve. Release from bone, k_rel, and EC50 are assumptions [A]; E_max is
+the member's ``drugs.zoledronate_max_effect``, fitted by ``taichi-bone calibrate zoledronate`` (docs/treatments.md
+§3, §8). The equations are linear, so the solution is the closed
 form below, summed over doses; the PK does not depend on the bone state.
 """
 from __future__ import annotations
@@ -35,8 +36,6 @@ K_PLASMA_PER_DAY = math.log(2.0) / T_HALF_ALPHA_H * 24.0
 V_PLASMA_L = CL_L_PER_H * 24.0 / K_PLASMA_PER_DAY
 #: release rate from bone k_rel [1/day]: a skeletal half-life of 10 years [A]
 K_RELEASE_PER_DAY = math.log(2.0) / (10.0 * DAYS_PER_YEAR)
-#: largest relative increase of osteoclast apoptosis E_max [-] [A]
-E_MAX = 1.0
 #: bone-bound amount of half effect EC50 [mg] [A]
 EC50_MG = 1.0
 
@@ -66,7 +65,8 @@ def bone_bound_mg(dose_days, dose_mg: float, grid_day: np.ndarray) -> np.ndarray
     return (1.0 - F_URINE) * dose_mg * k / (k - kr) * b.sum(axis=0)
 
 
-def oca_apoptosis_factor(B_mg: np.ndarray) -> np.ndarray:
-    """The PD slot ``oca_apoptosis_factor`` = 1 + E_max·B/(EC50 + B) [-] (1: no drug)."""
+def oca_apoptosis_factor(B_mg: np.ndarray, e_max: float) -> np.ndarray:
+    """The PD slot ``oca_apoptosis_factor`` = 1 + E_max·B/(EC50 + B) [-] (1: no drug); ``e_max`` is the member's
+    ``drugs.zoledronate_max_effect``."""
     B = np.asarray(B_mg, dtype=np.float64)
-    return 1.0 + E_MAX * B / (EC50_MG + B)
+    return 1.0 + e_max * B / (EC50_MG + B)
