@@ -47,6 +47,9 @@ DEFAULT_FIELDS = ("fbm", "fbm_change", "mu", *(f"mu_{kind.name}" for kind in COU
 PICTURE_PROCESSES = 2
 #: scheduling niceness of the picture processes: they never slow the simulation's own start and kernels
 PICTURE_NICENESS = 10
+#: the whole-run figures a :class:`SnapshotDumper` draws beside the maps (:meth:`SnapshotDumper.figure`): name ->
+#: the function of :mod:`taichi_bone.plots` that draws it
+RUN_FIGURES = {"treatment": "treatment", "bmd": "bmd"}
 
 
 def _time_label(t_day: float) -> str:
@@ -139,6 +142,11 @@ class _Painter:
         for p in paths:
             self.frames.setdefault(p.parent.name, []).append(p)
         return paths
+
+    def figure(self, name: str, kwargs: dict) -> Path:
+        """Draw the run's figure ``name`` of :data:`RUN_FIGURES` with ``kwargs``."""
+        from . import plots
+        return getattr(plots, RUN_FIGURES[name])(**kwargs)
 
     def finish(self, fps: float) -> dict[str, Path]:
         """One GIF per field, from the frames' pictures where its animator kept them all, else from the PNGs."""
@@ -245,6 +253,8 @@ def _serve() -> None:
             if error is None:
                 if kind == "start":
                     painter = _Painter(*args)
+                elif kind == "figure":
+                    painter.figure(*args)
                 else:
                     painter.paint(*args)
         except Exception:    # reported to the dumper's finish(), which raises it in the simulating process
@@ -330,6 +340,17 @@ class SnapshotDumper:
             self.frames.setdefault(p.parent.name, []).append(p)
         self.count += 1
         return paths
+
+    def figure(self, name: str, **kwargs) -> None:
+        """Draw the whole-run figure ``name`` of :data:`RUN_FIGURES`, ``plots.<name>(**kwargs)``, in the last
+        picture process (it draws the fewest maps), so that the simulating process imports no matplotlib; done by
+        :meth:`finish`, whose errors are its errors."""
+        if name not in RUN_FIGURES:
+            raise ValueError(f"unknown run figure {name!r}; one of {sorted(RUN_FIGURES)}")
+        if self._painter is not None:
+            self._painter.figure(name, kwargs)
+        else:
+            self._workers[-1].send(("figure", name, kwargs))
 
     def finish(self, fps: float = 4.0) -> Path | None:
         """Picture the last snapshot if it was skipped, write one GIF per field; returns the fbm GIF (or the

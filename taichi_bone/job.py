@@ -213,12 +213,14 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
         return {k: v for k, v in values.items() if k in known or k not in derived}
 
     written = []   # (time, series) of each snapshot written: a fresh run's summary, without reading the file back
+    fbm_ends = []  # member 0's fbm at the first and the last snapshot written: the treatment figure's map
 
     def on_snapshot(snap):
         if writer.n_written and to_ticks(snap.time_day) <= to_ticks(writer.last_time_day):   # in the file (resumed)
             return
         writer.append(snap.time_day, declared(snap.fields, writer.fields), declared(snap.series, writer.series))
         written.append((snap.time_day, snap.series))
+        fbm_ends[1:] = [np.array(snap.fields["fbm"][0], dtype=np.float64)]
         if dumper is not None:
             dumper(snap)
 
@@ -231,19 +233,31 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
+    run = f"{sim.labels[0]}, preset {members[0].preset}"
+    if dumper is not None:      # the whole-run figures of member 0, drawn in a picture process from these snapshots
+        t_day = np.array([t for t, _ in written])
+        series = {n: np.array([np.asarray(v[n]).reshape(-1)[0] for _, v in written]) for n in writer.series}
+        if sim.mineral_content is not None:
+            dumper.figure("bmd", t_day=t_day, series=series, path=dump_dir / "bmd.png",
+                          caption=f"{scenario.name}: section vBMD, aBMD and bone area, and bone area by cortical "
+                                  f"third ({run})")
+        if scenario.treatments:
+            from . import plots
+            from .maps import as_grid
+            dumper.figure("treatment", t_day=t_day, series=series, path=dump_dir / "treatment.png",
+                          caption=plots.treatment_caption(f"{scenario.name} ({run})", series),
+                          section=section, fbm_change=as_grid(section, fbm_ends[-1] - fbm_ends[0]),
+                          pk=(sim.course.grid_day, sim.course.serum_ng_per_mL))
     gif = dumper.finish() if dumper is not None else None
-    if dumps and resume:   # every interval's picture, limits over the whole run, none overwritten by a partial set
-        from . import fielddump
+    if dumps and resume:   # every picture from the whole file: limits over the whole run, none from a partial set
+        from . import fielddump, plots
         gif = next((p for p in fielddump.dump_result(nc_path, dump_dir) if str(p).endswith(".gif")), None)
-    if dumps and sim.mineral_content is not None:   # the BMD curves of member 0, from the whole file
-        from . import plots
-        plots.bmd(*plots.bmd_series_from_result(nc_path), dump_dir / "bmd.png",
-                  caption=f"{scenario.name}: section vBMD, aBMD and bone area, and bone area by cortical third "
-                          f"({sim.labels[0]}, preset {members[0].preset})")
-    if dumps and scenario.treatments:   # the drugs' curves beside the bone's, and the map of the change, of member 0
-        from . import plots
-        plots.treatment_from_result(nc_path, dump_dir / "treatment.png",
-                                    f"{scenario.name} ({sim.labels[0]}, preset {members[0].preset})")
+        if sim.mineral_content is not None:
+            plots.bmd(*plots.bmd_series_from_result(nc_path), dump_dir / "bmd.png",
+                      caption=f"{scenario.name}: section vBMD, aBMD and bone area, and bone area by cortical third "
+                              f"({run})")
+        if scenario.treatments:
+            plots.treatment_from_result(nc_path, dump_dir / "treatment.png", f"{scenario.name} ({run})")
     if resume:   # the summary covers the whole file, of which this run wrote its own part
         times, series = _summary_series(results.open_result(nc_path))
     else:

@@ -526,7 +526,6 @@ def treatment_from_result(result_path, path, what: str, member: int = 0) -> Path
     from .results import open_result
     res = open_result(result_path)
     first, last = (res.field("fbm", i, member=member) for i in (0, res.n_times - 1))
-    drugs = ", ".join(n.removesuffix("_serum_ng_per_mL") for n in serum_series_names(res.series_names))
     pk = None
     if isinstance(res.attrs.get("scenario_json"), Mapping):   # the PK solved again from the stored schedule (host)
         from .scenarios import Scenario
@@ -535,9 +534,13 @@ def treatment_from_result(result_path, path, what: str, member: int = 0) -> Path
         c = course(scen.treatments, scen.duration_days)
         pk = (c.grid_day, c.serum_ng_per_mL)
     return treatment(*treatment_series_from_result(result_path, member), path, section=res.section(),
-                     fbm_change=last - first, pk=pk,
-                     caption=f"{what}: serum concentration of {drugs}, bone area (and BMD) against time, change of "
-                             "fbm at the end")
+                     fbm_change=last - first, pk=pk, caption=treatment_caption(what, res.series_names))
+
+
+def treatment_caption(what: str, series_names) -> str:
+    """The caption of :func:`treatment` for the run ``what`` whose series are ``series_names``."""
+    drugs = ", ".join(n.removesuffix("_serum_ng_per_mL") for n in serum_series_names(series_names))
+    return f"{what}: serum concentration of {drugs}, bone area (and BMD) against time, change of fbm at the end"
 
 
 # ---------------------------------------------------------------------------------------------- index

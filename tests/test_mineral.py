@@ -227,6 +227,9 @@ def test_a_mineral_run_writes_its_series_summary_and_figure(tmp_path):
     assert summary["relative_vBMD_change_final"][0] == pytest.approx(v[-1] / v[0] - 1, rel=1e-12) and v[-1] < v[0]
     png = Image.open(out / "fields" / "bmd.png")
     assert "cortical third" in png.info["Description"]
+    # drawn by a picture process from the run's snapshots: the same pixels as drawn here from the file
+    again = plots.bmd(t, s, tmp_path / "again.png")
+    np.testing.assert_array_equal(np.asarray(png), np.asarray(Image.open(again)))
     with pytest.raises(M.BadInput, match="mineral = true"):
         plots.bmd_series_from_result(_plain_result(tmp_path))
 

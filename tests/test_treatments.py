@@ -555,6 +555,9 @@ def test_the_pictures_and_the_viewer_show_a_treated_run(tmp_path, monkeypatch):
                      "--set", "run.mineral=true"]) == 0
     png = out / "fields" / "treatment.png"
     assert "serum concentration of denosumab" in Image.open(png).info["Description"]
+    # a picture process drew it from the snapshots the run kept: the same pixels as drawn here from the file
+    again = plots.treatment_from_result(out / "result.nc", tmp_path / "again.png", "dmab (young, preset paper)")
+    np.testing.assert_array_equal(np.asarray(Image.open(png)), np.asarray(Image.open(again)))
     res = results.open_result(out / "result.nc")
     serum = res.series("denosumab_serum_ng_per_mL", 0)
     assert serum[0] == 0.0 and serum.max() > 1000.0

@@ -1,7 +1,8 @@
 """``treatment``: the built-in 20-year ``denosumab`` scenario (10 years of osteoporosis, then 60 mg every 6 months
-for 10 years) against 20 years of osteoporosis without drug, on the bundled young scan at 0.8 mm, warm, in this
-process (paper preset, default numerics): the cost of a treated run, setup and PK solve included, and the accepted
-RVE steps that explain it."""
+for 10 years) against 20 years of osteoporosis without drug, on the bundled young scan at 0.8 mm (paper preset,
+default numerics): the whole ``taichi-bone run`` command each, in a fresh process as users start it, with and
+without pictures; and the simulation alone, warm in this process, setup and PK solve included, with the accepted
+RVE steps that explain its cost."""
 from __future__ import annotations
 
 import time
@@ -21,12 +22,65 @@ TARGET_RATIO = 1.5
 CHEAPER = (("ros4", 0.25, 1e-4), ("mprk22", 2.0, 1e-6))
 
 
+#: the commands compared, treated and untreated (``--no-dumps`` added for the runs without pictures)
+COMMANDS = {"untreated": ["run", "osteoporosis", "--years", "20"], "treated": ["run", "denosumab"]}
+
+
 def targets(s: dict, quick: bool) -> list:
-    """The treated run at most 1.5 times the untreated one."""
-    return [{"target": f"treated 20-year run <= {TARGET_RATIO:g}x the untreated one (0.8 mm, PK knots included)",
-             "value": s["ratio"], "unit": "x", "met": bool(s["ratio"] <= TARGET_RATIO), "applies": not quick,
-             "detail": f"accepted RVE steps {s['rve_steps']['treated']} vs {s['rve_steps']['untreated']} "
-                       f"({s['step_ratio']:.1f}x); {s['knots']} PK knots"}]
+    """The treated ``taichi-bone run`` at most 1.5 times the untreated one, the whole command with its pictures (what
+    users run); the simulation alone beside it."""
+    steps = (f"accepted RVE steps {s['rve_steps']['treated']} vs {s['rve_steps']['untreated']} "
+             f"({s['step_ratio']:.1f}x); {s['knots']} PK knots")
+    if quick:
+        return [{"target": f"treated simulation <= {TARGET_RATIO:g}x the untreated one", "value": s["ratio"],
+                 "unit": "x", "met": bool(s["ratio"] <= TARGET_RATIO), "applies": False, "detail": steps}]
+    cmd = s["command"]
+    return [{"target": f"treated 20-year taichi-bone run <= {TARGET_RATIO:g}x the untreated one (whole command with "
+                       "pictures, 0.8 mm)",
+             "value": cmd["pictures"]["ratio"], "unit": "x", "met": bool(cmd["pictures"]["ratio"] <= TARGET_RATIO),
+             "applies": True,
+             "detail": f"{cmd['pictures']['treated_s']:.2f} s vs {cmd['pictures']['untreated_s']:.2f} s; --no-dumps "
+                       f"{cmd['no_pictures']['ratio']:.2f}x ({cmd['no_pictures']['treated_s']:.2f} s vs "
+                       f"{cmd['no_pictures']['untreated_s']:.2f} s); the simulation alone {s['ratio']:.1f}x "
+                       f"(warm, in process), {steps}"}]
+
+
+def _commands(ctx: Context, repeats: int) -> tuple[list, dict]:
+    """The two ``taichi-bone run`` commands, with and without pictures, fresh processes interleaved ``repeats``
+    times; the median wall of each."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from ..probe import run_probed
+    tmp = Path(tempfile.mkdtemp(prefix="taichi_bone_treatment_"))
+    walls: dict = {}
+    try:
+        for _ in range(repeats):
+            for extra in ([], ["--no-dumps"]):
+                for name, args in COMMANDS.items():
+                    d = tmp / name
+                    p = run_probed([*args, *extra, "--quiet", "--out", str(d)], ctx.env)
+                    shutil.rmtree(d, ignore_errors=True)
+                    walls.setdefault(("no_pictures" if extra else "pictures", name), []).append(p["process_wall_s"])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rows, out = [], {}
+    for kind in ("pictures", "no_pictures"):
+        med = {name: float(sorted(walls[kind, name])[(repeats - 1) // 2]) for name in COMMANDS}
+        out[kind] = {"treated_s": med["treated"], "untreated_s": med["untreated"],
+                     "ratio": med["treated"] / med["untreated"],
+                     "walls_s": {name: walls[kind, name] for name in COMMANDS}}
+        flag = "" if kind == "pictures" else " --no-dumps"
+        for name, args in COMMANDS.items():
+            rows.append(ctx.row(f"taichi-bone {' '.join(args)}{flag} (fresh process)", run_s=med[name], metric="wall",
+                                value=med[name], unit="s", command="taichi-bone " + " ".join(args) + flag,
+                                note=f"median of {repeats} interleaved runs (walls "
+                                     f"{', '.join(f'{w:.2f}' for w in walls[kind, name])} s)"))
+        rows.append(ctx.row(f"taichi-bone run treated / untreated{flag}, whole command", run_s=med["treated"],
+                            metric="cost ratio",
+                            value=out[kind]["ratio"], unit="x", note="fresh processes, medians"))
+    return rows, out
 
 
 def _timed(section, scenario, params=None) -> dict:
@@ -88,4 +142,7 @@ def treatment(ctx: Context) -> tuple[list, dict]:
                "rve_steps": {k: v["rve_steps"] for k, v in best.items()},
                "knots": best["treated"]["knots"],
                "wall_s": {k: [x["wall_s"] for x in r] for k, r in runs.items()}}
+    if not ctx.quick:      # the built-in 20-year scenario only
+        command_rows, summary["command"] = _commands(ctx, repeats=3)
+        rows += command_rows
     return rows, summary
