@@ -198,10 +198,10 @@ def calibrate_drug(case: Case, drug: str, target_gain: float = 0.03, years_befor
                    years_on: int = 3, rtol: float = 1e-3, method: str = "auto", per_round: int = 6,
                    search: Sequence[float] | None = None) -> CalibrationResult:
     """Fit the ``drug``'s ``member_key`` parameter (denosumab: the accessibility χ; zoledronate: E_max) so that
-    ``years_on`` years of its labelled regimen (the registry's reference dose and interval), after ``years_before`` years of osteoporosis, leave the total
-    bone area ``target_gain`` above the untreated arm (docs/treatments.md §8: +3 % for both, whose total hip gains
-    against placebo at 3 years are the same). The untreated arm (the parameter at 0) runs in the same ensemble as
-    every candidate.
+    ``years_on`` years of its labelled regimen (the registry's reference dose and interval), after
+    ``years_before`` years of osteoporosis, leave the total bone area ``target_gain`` above the untreated arm
+    (docs/treatments.md §8: +3 % for both, whose total hip gains against placebo at 3 years are the same). The
+    untreated arm (the parameter at 0) runs in the same ensemble as every candidate.
 
     Args:
         case: the geometry, the cap on its initial fbm and the parameters (its first member: the preset and its
@@ -228,12 +228,13 @@ def calibrate_drug(case: Case, drug: str, target_gain: float = 0.03, years_befor
                                               first_dose_day=start, doses=doses),))
 
     def evaluate(values):
-        members = [case.params.with_values(drugs={d.member_key: c}) for c in [0.0, *map(float, np.atleast_1d(values))]]
+        values = [0.0, *map(float, np.atleast_1d(values))]
+        members = [case.params.with_values(drugs={d.member_key: c}) for c in values]
         area = Simulation(case.derived(members, scenario)).run().area_at(end)
         return area[1:] / area[0] - 1.0
 
-    return _fit(d.member_key, "-", evaluate, target_gain, 0.0, tuple(search or d.member_range), 0.0, method,
-                per_round, case.params, case.params.stimulus.kind, end - start,
+    search = d.member_range if search is None else search
+    return _fit(d.member_key, "-", evaluate, target_gain, 0.0, tuple(search), 0.0, method, per_round, case.params, case.params.stimulus.kind, end - start,
                 f"total bone area {100 * target_gain:g} % above the untreated arm after {years_on} years of "
                 f"{drug} {d.reference_dose_mg:g} mg every {d.reference_interval_days:g} days ({doses} doses), from "
                 f"year {years_before:g} of osteoporosis", relative_tol=rtol)

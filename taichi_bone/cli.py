@@ -127,8 +127,8 @@ def _setup(args):
 
 
 def calibrations() -> tuple[str, ...]:
-    """What ``taichi-bone calibrate`` runs: the API's calibrations (PTH, κ of each stimulus kind, the drugs'
-    accessibility), then the λ study."""
+    """What ``taichi-bone calibrate`` runs: the API's calibrations (PTH, κ of each stimulus kind, each fitted drug
+    constant: denosumab's χ, zoledronate's E_max), then the λ study."""
     from . import api
     return (*api.CALIBRATIONS, "lambda")
 

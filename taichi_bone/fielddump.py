@@ -127,6 +127,12 @@ def dump_snapshot(out_dir, section: Section, time_day: float, fields: Mapping[st
     return paths
 
 
+def draw_run_figure(name: str, kwargs: dict) -> Path:
+    """Draw the whole-run figure ``name`` of :data:`RUN_FIGURES` with ``kwargs``."""
+    from . import plots
+    return getattr(plots, RUN_FIGURES[name])(**kwargs)
+
+
 class _Painter:
     """The drawing side of a :class:`SnapshotDumper`: one :class:`~taichi_bone.maps.MapAnimator` per field, the
     frames written and, at the end, one GIF per field."""
@@ -142,11 +148,6 @@ class _Painter:
         for p in paths:
             self.frames.setdefault(p.parent.name, []).append(p)
         return paths
-
-    def figure(self, name: str, kwargs: dict) -> Path:
-        """Draw the run's figure ``name`` of :data:`RUN_FIGURES` with ``kwargs``."""
-        from . import plots
-        return getattr(plots, RUN_FIGURES[name])(**kwargs)
 
     def finish(self, fps: float) -> dict[str, Path]:
         """One GIF per field, from the frames' pictures where its animator kept them all, else from the PNGs."""
@@ -171,6 +172,7 @@ class _PictureProcess:
         self.proc = subprocess.Popen([sys.executable, "-m", "taichi_bone.fielddump"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
         self.outbox: queue.Queue = queue.Queue()
+        self.feed_error: str | None = None
         self.feeder = threading.Thread(target=self._feed, name="taichi-bone pictures feeder", daemon=True)
         self.feeder.start()
 
@@ -193,6 +195,9 @@ class _PictureProcess:
                     return
         except OSError:      # the process is gone; finish() reports its exit code
             return
+        except Exception:    # a message that cannot be pickled: the process is told to stop, finish() says why
+            self.feed_error = traceback.format_exc()
+            self.proc.stdin.close()
 
     @staticmethod
     def release_all(workers: list) -> None:
@@ -210,7 +215,7 @@ class _PictureProcess:
             reply = None
         self.feeder.join()
         code = self.proc.wait()
-        return reply or ("error", f"the picture process stopped with exit code {code}")
+        return reply or ("error", self.feed_error or f"the picture process stopped with exit code {code}")
 
 
 def start_picture_processes() -> None:
@@ -254,7 +259,7 @@ def _serve() -> None:
                 if kind == "start":
                     painter = _Painter(*args)
                 elif kind == "figure":
-                    painter.figure(*args)
+                    draw_run_figure(*args)
                 else:
                     painter.paint(*args)
         except Exception:    # reported to the dumper's finish(), which raises it in the simulating process
@@ -344,13 +349,13 @@ class SnapshotDumper:
     def figure(self, name: str, **kwargs) -> None:
         """Draw the whole-run figure ``name`` of :data:`RUN_FIGURES`, ``plots.<name>(**kwargs)``, in the last
         picture process (it draws the fewest maps), so that the simulating process imports no matplotlib; done by
-        :meth:`finish`, whose errors are its errors."""
+        :meth:`finish`, which raises its errors (as a RuntimeError with the picture process's traceback)."""
         if name not in RUN_FIGURES:
             raise ValueError(f"unknown run figure {name!r}; one of {sorted(RUN_FIGURES)}")
-        if self._painter is not None:
-            self._painter.figure(name, kwargs)
-        else:
+        if self._workers:
             self._workers[-1].send(("figure", name, kwargs))
+        else:                       # drawing in this process, or no maps at all
+            draw_run_figure(name, kwargs)
 
     def finish(self, fps: float = 4.0) -> Path | None:
         """Picture the last snapshot if it was skipped, write one GIF per field; returns the fbm GIF (or the

@@ -185,8 +185,7 @@ DENOSUMAB_ACCESSIBILITY_FITTED = 4.376e-5
 DENOSUMAB_ACCESSIBILITY_PUBLISHED = 0.012
 #: zoledronate's E_max, the largest relative increase of osteoclast apoptosis, fitted by ``taichi-bone calibrate
 #: zoledronate`` on the bundled young section at 0.8 mm, micro stimulus (docs/treatments.md §8: +3 % bone area against
-#: the untreated arm after three yearly infusions), in the paper and the consistent preset; one doubling (1) was
-#: assumed before the fit and gained about fourteen times the target in the paper preset
+#: the untreated arm after three yearly infusions), in the paper and the consistent preset
 ZOLEDRONATE_MAX_EFFECT_FITTED = {"paper": 0.02490, "consistent": 2.898}
 
 

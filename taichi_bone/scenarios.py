@@ -25,6 +25,7 @@ from .errors import BadInput
 from .params import ModelParams
 from .timeline import every, to_ticks
 from .treatments import Treatment
+from .treatments.registry import check_one_patient
 from .units import DAYS_PER_YEAR
 
 PTH_SYMBOLS = ("normal", "osteoporosis")
@@ -153,6 +154,7 @@ class Scenario:
         trs = tuple(Treatment.from_dict(t) for t in self.treatments)
         for tr in trs:
             tr.check_within(self.duration_days)
+        check_one_patient(trs)
         object.__setattr__(self, "treatments", trs)
         self._check_continuous_load()
         object.__setattr__(self, "_load_pieces", self._expand_load())

@@ -339,7 +339,7 @@ class Simulation:
     def _rows_at(self, base: np.ndarray, t_day: float) -> np.ndarray:
         """(K, P) ``base`` rows with every drug's PD slots on the knot interval holding ``t_day``."""
         rows = base.copy()
-        for k, p in enumerate(self.members):       # the drugs' action on each member; a member's χ scales its sink
+        for k, p in enumerate(self.members):       # the drugs' action on each member, scaled by its own χ or E_max
             for name, v in self.course.slots_at(t_day, p).items():
                 rows[k, cells.PACK_INDEX[name]] = v
         return rows

@@ -492,6 +492,36 @@ def test_each_member_takes_its_own_accessibility(tiny):
     assert area[0] < area[1] < area[2]
 
 
+def test_each_member_takes_its_own_zoledronate_max_effect(tiny):
+    from taichi_bone.simulation import Simulation
+    members = [PAPER.with_values(drugs={"zoledronate_max_effect": e}) for e in (0.0, 0.02, 0.04)]
+    sim = Simulation(Case(tiny, members, _scenario("zoledronate", 5.0, years=0.5, first=20.0, doses=1,
+                                                   interval=365.0)))
+    sim.t_day = 60.0
+    f = sim.packed_rows()[:, cells.I.oca_apoptosis_factor]
+    # the factor's distance from 1 is proportional to E_max, and E_max = 0 is no drug
+    assert f[0] == 1.0 and f[2] - 1.0 == pytest.approx(2 * (f[1] - 1.0), rel=1e-12) and f[1] > 1.0
+    sim.t_day = 0.0
+    area = sim.run().bone_area_mm2[:, -1]
+    assert area[0] < area[1] < area[2]
+
+
+@pytest.mark.parametrize("drug, dose, interval", [("zoledronate", 5.0, 365.0), ("denosumab", 60.0, 182.5)])
+def test_two_courses_of_a_drug_are_one_course_with_their_doses(drug, dose, interval):
+    # the bone-bound zoledronate and denosumab's saturable elimination depend on all doses together
+    one = treatments.course([Treatment(drug, dose, interval, first_dose_day=50.0, doses=4)], 2000.0)
+    two = treatments.course([Treatment(drug, dose, interval, first_dose_day=50.0, doses=2),
+                             Treatment(drug, dose, interval, first_dose_day=50.0 + 2 * interval, doses=2)], 2000.0)
+    np.testing.assert_array_equal(one.knots_day, two.knots_day)
+    np.testing.assert_allclose(two.serum_ng_per_mL[drug], one.serum_ng_per_mL[drug], rtol=1e-12, atol=0)
+    for t in (60.0, 50.0 + 2.5 * interval, 1900.0):
+        assert two.slots_at(t) == pytest.approx(one.slots_at(t), rel=1e-12)
+    with pytest.raises(BadInput, match="same body_weight_kg"):
+        treatments.course([Treatment(drug, dose, interval, first_dose_day=50.0, doses=1),
+                           Treatment(drug, dose, interval, first_dose_day=900.0, doses=1, body_weight_kg=70.0)],
+                          2000.0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("drug, key, above", [("denosumab", "denosumab_accessibility", 0.012),
                                               ("zoledronate", "zoledronate_max_effect", 1.0)])
@@ -561,7 +591,8 @@ def test_the_pictures_and_the_viewer_show_a_treated_run(tmp_path, monkeypatch):
     res = results.open_result(out / "result.nc")
     serum = res.series("denosumab_serum_ng_per_mL", 0)
     assert serum[0] == 0.0 and serum.max() > 1000.0
-    drug, bone, change = figures[-1].axes[:3]
+    assert len(figures) == 1            # the redraw above: the run drew its own in a picture process
+    drug, bone, change = figures[0].axes[:3]
     pk = treatments.course(scenarios.load_scenario(str(scen)).treatments, 240.0)
     np.testing.assert_array_equal(drug.lines[0].get_ydata(), pk.serum_ng_per_mL["denosumab"])   # the saw-tooth
     np.testing.assert_array_equal(drug.lines[1].get_ydata(), serum)                             # the snapshots

@@ -50,13 +50,13 @@ def _dCdt(C: float, A_ng: float, Vc_mL: float) -> float:
             - V_MAX_NG_PER_KG_DAY / V_C_ML_PER_KG * C / (K_M_NG_PER_ML + C) - K_EL_PER_DAY * C)
 
 
-def serum_ng_per_mL(dose_days, dose_mg: float, body_weight_kg: float, grid_day: np.ndarray) -> np.ndarray:
+def serum_ng_per_mL(dose_days, dose_mg, body_weight_kg: float, grid_day: np.ndarray) -> np.ndarray:
     """Serum concentration C [ng/mL] on ``grid_day`` (sorted, every dose day on it, steps ≤ :data:`PK_STEP_DAYS`),
     by classical RK4 with the depot solved exactly (A decays as exp(−k_a·t) between doses). 0 before the first dose.
 
     Args:
         dose_days: the dose days [day], sorted.
-        dose_mg: dose of each administration [mg].
+        dose_mg: dose of each administration [mg], one amount or one per dose.
         body_weight_kg: body weight [kg] (V_c = 77.9 mL/kg·BW; V_max/V_c does not depend on it).
         grid_day: ``(G,)`` times [day].
 
@@ -66,8 +66,10 @@ def serum_ng_per_mL(dose_days, dose_mg: float, body_weight_kg: float, grid_day: 
     g = np.asarray(grid_day, dtype=np.float64)
     out = np.zeros(g.size)
     Vc = V_C_ML_PER_KG * body_weight_kg
-    D = dose_mg * 1e6                                   # mg -> ng
-    doses = sorted(float(t) for t in dose_days)
+    days = np.asarray(dose_days, dtype=np.float64)
+    order = np.argsort(days, kind="stable")
+    doses = days[order].tolist()
+    D = (np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), days.shape)[order] * 1e6).tolist()   # mg -> ng
     j = 0
     C = A = 0.0
     started = False
@@ -84,7 +86,7 @@ def serum_ng_per_mL(dose_days, dose_mg: float, body_weight_kg: float, grid_day: 
             C += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             A = A1
         while j < len(doses) and doses[j] <= t + 1e-9:
-            A += D                                      # a dose enters the depot (right-continuous)
+            A += D[j]                                   # a dose enters the depot (right-continuous)
             j += 1
             started = True
         out[i] = C

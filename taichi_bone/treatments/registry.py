@@ -59,9 +59,10 @@ class Drug:
         knot_days: spacing of the PK knots [day] (the slot is constant between knots; docs/treatments.md §4); with
             ``knot_change`` the largest spacing.
         pk_step_days: largest step of the host PK grid [day].
-        serum: ``serum(dose_days, dose_mg, body_weight_kg, grid_day) -> (G,)`` serum concentration [ng/mL].
+        serum: ``serum(dose_days, dose_mg, body_weight_kg, grid_day) -> (G,)`` serum concentration [ng/mL] of every
+            dose of the drug in a scenario, its courses together (``dose_days`` sorted, ``dose_mg`` one per dose).
         effect: ``effect(dose_days, dose_mg, body_weight_kg, grid_day, serum) -> (G,)`` the slot's value per unit
-            of ``member_key``.
+            of ``member_key``, from the same doses and that serum.
         reference_dose_mg, reference_interval_days: the labelled regimen (docs and scenarios).
         member_key: the ``[drugs]`` parameter (:class:`~taichi_bone.params.DrugParams`) that is the member's
             factor on the effect (denosumab: the accessibility χ; zoledronate: E_max), fitted by ``taichi-bone
@@ -71,8 +72,8 @@ class Drug:
             :func:`linear_knots`: the chords between knots stay within ``knot_change`` of ``1 + slot`` (a member
             whose ``member_key`` is ``knot_member_scale``), knots at most ``knot_days`` apart [-]; None: piecewise
             constant, a knot every ``knot_days``.
-        knot_member_scale: the value of ``member_key`` the linear knots are placed for (denosumab: the published χ, above
-            the fitted one, so that the knots are fine enough for every member of an ensemble).
+        knot_member_scale: the value of ``member_key`` the linear knots are placed for (denosumab: the published χ,
+            above the fitted one, so that the knots are fine enough for every member of an ensemble).
     """
 
     name: str
@@ -196,6 +197,29 @@ class Course:
         if g.size == 0 or t_day < g[0]:
             return 0.0
         return float(np.interp(t_day, g, self.serum_ng_per_mL[drug]))
+
+
+def check_one_patient(treatments: Sequence) -> None:
+    """Raise :class:`BadInput` if two courses of one drug give different body weights: a scenario is one patient,
+    and a drug's PK is solved for all its doses together."""
+    for name in dict.fromkeys(tr.drug for tr in treatments):
+        weights = sorted({tr.body_weight_kg for tr in treatments if tr.drug == name})
+        if len(weights) > 1:
+            raise BadInput(f"the courses of {name} give body weights {weights} kg; give every course of one drug "
+                           "the same body_weight_kg (a scenario is one patient)")
+
+
+def _doses_by_drug(treatments: Sequence) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """``{drug: (dose days (D,) sorted, dose (D,) [mg], body weight [kg])}``: every course of a drug together, in
+    order of first mention, since a drug's PK and its effect depend on all its doses."""
+    out = {}
+    for name in dict.fromkeys(tr.drug for tr in treatments):
+        mine = [tr for tr in treatments if tr.drug == name]
+        days = np.concatenate([np.asarray(tr.dose_days(), dtype=np.float64) for tr in mine])
+        mg = np.concatenate([np.full(tr.n_doses, float(tr.dose_mg)) for tr in mine])
+        order = np.argsort(days, kind="stable")
+        out[name] = (days[order], mg[order], mine[0].body_weight_kg)
+    return out
 
 
 def _knot_days(days: np.ndarray, duration_days: float) -> np.ndarray:
@@ -346,38 +370,31 @@ def course(treatments: Sequence, duration_days: float, knot_scale: float = 1.0) 
     empty = {name: np.zeros(0) for name in DRUGS}
     if not treatments:
         return Course(np.zeros(0), empty, np.zeros(0), {})
-    days = {id(tr): np.asarray(tr.dose_days()) for tr in treatments}
+    check_one_patient(treatments)
+    doses = _doses_by_drug(treatments)
     knots = []
-    for tr in treatments:
-        drug = get(tr.drug)
+    for name, (dose_days, _, _) in doses.items():
+        drug = get(name)
         if drug.knot_change is not None and drug.slot != "rankl_sink":
             raise BadInput(f"drug {drug.name!r}: only a RANKL sink can be piecewise linear (knot_change); give "
                            f"knot_change=None for its slot {drug.slot!r}.")
         step = drug.knot_days * knot_scale
-        n = max(0, math.ceil((duration_days - tr.first_dose_day) / step - 1e-9))
-        regular = tr.first_dose_day + step * np.arange(n) if drug.knot_change is None else []
-        knots += [regular, days[id(tr)]]
+        n = max(0, math.ceil((duration_days - dose_days[0]) / step - 1e-9))
+        regular = dose_days[0] + step * np.arange(n) if drug.knot_change is None else []
+        knots += [regular, dose_days]
     knots = _knot_days(np.concatenate(knots), duration_days)
     start = float(knots[0])
-    step = min(get(tr.drug).pk_step_days for tr in treatments)
+    step = min(DRUGS[name].pk_step_days for name in doses)
     grid = _grid([knots], start, duration_days, step)
     serum = {name: np.zeros(grid.size) for name in DRUGS}
     effect = {}
-    for tr in treatments:
-        drug = get(tr.drug)
-        c = drug.serum(days[id(tr)], tr.dose_mg, tr.body_weight_kg, grid)
-        serum[drug.name] = serum[drug.name] + c
-        v = drug.effect(days[id(tr)], tr.dose_mg, tr.body_weight_kg, grid, c)
-        if drug.name not in effect:
-            effect[drug.name] = v
-        elif SLOTS[drug.slot].combine == "sum":       # two courses of one drug
-            effect[drug.name] = effect[drug.name] + v
-        else:
-            effect[drug.name] = effect[drug.name] * v
+    for name, (dose_days, dose_mg, bw) in doses.items():
+        serum[name] = DRUGS[name].serum(dose_days, dose_mg, bw, grid)
+        effect[name] = DRUGS[name].effect(dose_days, dose_mg, bw, grid, serum[name])
     linear = [name for name in effect if DRUGS[name].knot_change is not None]
     for name in linear:
         drug = DRUGS[name]
-        dose_days = np.unique(np.concatenate([days[id(tr)] for tr in treatments if tr.drug == name]))
+        dose_days = np.unique(doses[name][0])
         q = 1.0 + drug.knot_member_scale * effect[name]
         knots = np.r_[knots, linear_knots(grid, q, dose_days, drug.knot_change * knot_scale,
                                           drug.knot_days * knot_scale)]
@@ -388,8 +405,7 @@ def course(treatments: Sequence, duration_days: float, knot_scale: float = 1.0) 
     means, rates = {}, {}
     for name, v in effect.items():
         if name in linear:        # its values at the knots and the slopes between them
-            doses = np.concatenate([days[id(tr)] for tr in treatments if tr.drug == name])
-            pinned = np.isin(np.round(grid[edges], 9), np.round(doses, 9))
+            pinned = np.isin(np.round(grid[edges], 9), np.round(doses[name][0], 9))
             pinned[-1] = True           # the end: a washed-out tail's last chord would dip below the curve
             at = linear_projection(grid, v, edges, pinned)
             rates[name] = np.diff(at) / (grid[edges[1:]] - grid[edges[:-1]])
@@ -401,7 +417,7 @@ def course(treatments: Sequence, duration_days: float, knot_scale: float = 1.0) 
         # after the drug's last dose, once its effect has washed out below EFFECT_FLOOR it is none at all: the
         # knots of a long drug-free tail cost launches and change nothing
         neutral = SLOTS[DRUGS[name].slot].neutral
-        last = max(tr.dose_days()[-1] for tr in treatments if tr.drug == name)
+        last = doses[name][0][-1]
         out = (knots > last) & (np.abs(m - neutral) < EFFECT_FLOOR)
         if out.any():
             m[np.argmax(out):] = neutral

@@ -40,33 +40,38 @@ K_RELEASE_PER_DAY = math.log(2.0) / (10.0 * DAYS_PER_YEAR)
 EC50_MG = 1.0
 
 
-def _since(dose_days, grid_day):
+def _since(dose_days, dose_mg, grid_day):
+    # the time since each dose (doses, G), whether it was given, and each dose's amount (doses, 1)
     g = np.asarray(grid_day, dtype=np.float64)
-    tau = g[None, :] - np.asarray(sorted(dose_days), dtype=np.float64)[:, None]   # (doses, G)
-    return tau, tau >= -1e-9
+    days = np.asarray(dose_days, dtype=np.float64)
+    order = np.argsort(days, kind="stable")
+    D = np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), days.shape)[order][:, None]
+    tau = g[None, :] - days[order][:, None]
+    return tau, tau >= -1e-9, D
 
 
-def serum_ng_per_mL(dose_days, dose_mg: float, body_weight_kg: float, grid_day: np.ndarray) -> np.ndarray:
-    """Plasma concentration [ng/mL] on ``grid_day``: Σ_i (D/V)·exp(−k(t − t_i)) (closed form; ``body_weight_kg``
-    is not a covariate of this PK). Returns ``(G,)``."""
-    tau, on = _since(dose_days, grid_day)
+def serum_ng_per_mL(dose_days, dose_mg, body_weight_kg: float, grid_day: np.ndarray) -> np.ndarray:
+    """Plasma concentration [ng/mL] on ``grid_day``: Σ_i (D_i/V)·exp(−k(t − t_i)) (closed form; ``dose_mg`` one
+    amount or one per dose; ``body_weight_kg`` is not a covariate of this PK). Returns ``(G,)``."""
+    tau, on, D = _since(dose_days, dose_mg, grid_day)
     with np.errstate(over="ignore"):
         a = np.where(on, np.exp(-K_PLASMA_PER_DAY * np.maximum(tau, 0.0)), 0.0)
-    return dose_mg / V_PLASMA_L * 1e3 * a.sum(axis=0)      # mg/L = µg/mL -> ng/mL
+    return (D / V_PLASMA_L * 1e3 * a).sum(axis=0)      # mg/L = µg/mL -> ng/mL
 
 
-def bone_bound_mg(dose_days, dose_mg: float, grid_day: np.ndarray) -> np.ndarray:
-    """Amount bound to bone B [mg] on ``grid_day``: Σ_i (1 − f_u)·D·k/(k − k_rel)·(e^(−k_rel τ) − e^(−k τ)),
-    τ = t − t_i ≥ 0 (closed form of dB/dt above). Returns ``(G,)``."""
-    tau, on = _since(dose_days, grid_day)
+def bone_bound_mg(dose_days, dose_mg, grid_day: np.ndarray) -> np.ndarray:
+    """Amount bound to bone B [mg] on ``grid_day``: Σ_i (1 − f_u)·D_i·k/(k − k_rel)·(e^(−k_rel τ) − e^(−k τ)),
+    τ = t − t_i ≥ 0 (closed form of dB/dt above; ``dose_mg`` one amount or one per dose). Returns ``(G,)``."""
+    tau, on, D = _since(dose_days, dose_mg, grid_day)
     t = np.maximum(tau, 0.0)
     k, kr = K_PLASMA_PER_DAY, K_RELEASE_PER_DAY
     b = np.where(on, np.exp(-kr * t) - np.exp(-k * t), 0.0)
-    return (1.0 - F_URINE) * dose_mg * k / (k - kr) * b.sum(axis=0)
+    return (1.0 - F_URINE) * k / (k - kr) * (D * b).sum(axis=0)
 
 
 def oca_apoptosis_factor(B_mg: np.ndarray, e_max: float) -> np.ndarray:
-    """The PD slot ``oca_apoptosis_factor`` = 1 + E_max·B/(EC50 + B) [-] (1: no drug); ``e_max`` is the member's
-    ``drugs.zoledronate_max_effect``."""
+    """The PD slot ``oca_apoptosis_factor`` = 1 + E_max·B/(EC50 + B) [-] (1: no drug). The registry takes it at
+    ``e_max`` = 1, and each member's ``drugs.zoledronate_max_effect`` scales its distance from 1
+    (:meth:`~taichi_bone.treatments.Course.slots_at`), which is the same thing."""
     B = np.asarray(B_mg, dtype=np.float64)
     return 1.0 + e_max * B / (EC50_MG + B)
