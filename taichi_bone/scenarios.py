@@ -350,6 +350,8 @@ class Scenario:
             if isinstance(d.get("activity"), list):
                 d["activity"] = tuple(d["activity"])
             return cls(**d)
+        except BadInput:                          # already one sentence naming the problem
+            raise
         except (TypeError, ValueError) as exc:   # e.g. duration_days = "abc", or a schedule that is not pairs
             raise BadInput(f"invalid scenario ({exc}); give duration_days as a number of days and PTH_pM / "
                            "load_factor as lists of [t_start_day, value] pairs") from None
