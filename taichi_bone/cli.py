@@ -487,7 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 "analyses, cohorts on Dask; docs/studies.md), or the paper's dt-mech (Appendix B) "
                                 "and stimulus (none/micro/tissue over 40 years of osteoporosis) studies.",
             (common, cfgp))
-    p.add_argument("which", help="FILE.toml | a bundled study (cohort, freedom, osteoporosis-gsa) | dt-mech | stimulus")
+    p.add_argument("which", help="FILE.toml | a bundled study (cohort, freedom, zoledronate-dose, osteoporosis-gsa, "
+                                 "life-course-gsa) | dt-mech | stimulus")
     p.add_argument("--out", default=None, help="result folder (default results/study[/NAME])")
     p.add_argument("--years", type=float, default=None)
     g = p.add_argument_group("study files")

@@ -40,6 +40,17 @@ def test_bundled_freedom_study_has_the_trial_design():
         assert days[0] == 10 * DAYS_PER_YEAR and math.isclose(days[-1], last_day * DAYS_PER_YEAR)
 
 
+def test_bundled_zoledronate_dose_study_has_the_single_dose_design():
+    path = study_file("zoledronate-dose")
+    s = load_study(text=_one_scan(path.read_text(encoding="utf-8"), 3.2))
+    assert [c.name for c in s.scenarios] == ["placebo", "zoledronate-1mg", "zoledronate-5mg"]
+    assert {c.duration_days for c in s.scenarios} == {15 * DAYS_PER_YEAR} and s.times_years == (10.0, 12.0, 15.0)
+    assert s.scenarios[0].treatments == ()
+    for arm, mg in zip(s.scenarios[1:], (1.0, 5.0)):
+        (tr,) = arm.treatments
+        assert tr.drug == "zoledronate" and tr.dose_mg == mg and tr.dose_days() == (10 * DAYS_PER_YEAR,)
+
+
 def _recs():
     """A hand-made run table of two scans, a placebo and a treated arm, changes from t = 0 at years 1 and 2."""
     rows = []
