@@ -478,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/calibration")
     p.add_argument("--overwrite", action="store_true", help="replace the calibration already in --out")
     p.add_argument("--target", type=float, default=None,
-                   help="target loss (denosumab: gain) as a fraction (0.01 = 1 %%)")
+                   help="target loss (a drug: gain) as a fraction (0.01 = 1 %%)")
     p.add_argument("--window-days", type=float, default=None, help="calibration window (days)")
     p.add_argument("--method", choices=["auto", "batched", "sequential"], default="auto",
                    help="root finder: auto (Brent on the CPU, batched ensembles on CUDA), batched or sequential")
