@@ -234,7 +234,8 @@ def calibrate_drug(case: Case, drug: str, target_gain: float = 0.03, years_befor
         return area[1:] / area[0] - 1.0
 
     search = d.member_range if search is None else search
-    return _fit(d.member_key, "-", evaluate, target_gain, 0.0, tuple(search), 0.0, method, per_round, case.params, case.params.stimulus.kind, end - start,
+    return _fit(d.member_key, "-", evaluate, target_gain, 0.0, tuple(search), 0.0, method, per_round, case.params,
+                case.params.stimulus.kind, end - start,
                 f"total bone area {100 * target_gain:g} % above the untreated arm after {years_on} years of "
                 f"{drug} {d.reference_dose_mg:g} mg every {d.reference_interval_days:g} days ({doses} doses), from "
                 f"year {years_before:g} of osteoporosis", relative_tol=rtol)

@@ -235,8 +235,8 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
     wall = time.perf_counter() - t0
     run = f"{sim.labels[0]}, preset {members[0].preset}"
     if dumper is not None:      # the whole-run figures of member 0, drawn in a picture process from these snapshots
-        t_day = np.array([t for t, _ in written])
-        series = {n: np.array([np.asarray(v[n]).reshape(-1)[0] for _, v in written]) for n in writer.series}
+        t_day, stacked = _written_series(written, writer.series)
+        series = {n: v[0] for n, v in stacked.items()}
         if sim.mineral_content is not None:
             dumper.figure("bmd", t_day=t_day, series=series, path=dump_dir / "bmd.png",
                           caption=f"{scenario.name}: section vBMD, aBMD and bone area, and bone area by cortical "
@@ -261,15 +261,20 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
     if resume:   # the summary covers the whole file, of which this run wrote its own part
         times, series = _summary_series(results.open_result(nc_path))
     else:
-        times = np.array([t for t, _ in written])
-        series = {n: np.stack([np.asarray(s[n], dtype=np.float64) for _, s in written], axis=1)
-                  for n in _SUMMARY_SERIES if n in writer.series}
+        times, series = _written_series(written, [n for n in _SUMMARY_SERIES if n in writer.series])
     return _write_summary(out, sim, scenario, times, series, section, rec, wall, gif,
                           resumed_from_day=start_day if resume else None)
 
 
 #: the series summary.json is made of (the BMD ones only in runs with the mineral option)
 _SUMMARY_SERIES = ("bone_area_mm2", "vBMD_section_mg_cm3", "aBMD_g_cm2")
+
+
+def _written_series(written: list, names) -> tuple[np.ndarray, dict]:
+    """The times (nt,) and the series ``{name: (K, nt)}`` of ``names`` of the snapshots a run wrote, ``written``
+    as ``[(time, {name: (K,)})]``."""
+    return (np.array([t for t, _ in written]),
+            {n: np.stack([np.asarray(v[n], dtype=np.float64) for _, v in written], axis=1) for n in names})
 
 
 def _summary_series(res) -> tuple[np.ndarray, dict]:

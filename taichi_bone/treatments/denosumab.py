@@ -66,10 +66,9 @@ def serum_ng_per_mL(dose_days, dose_mg, body_weight_kg: float, grid_day: np.ndar
     g = np.asarray(grid_day, dtype=np.float64)
     out = np.zeros(g.size)
     Vc = V_C_ML_PER_KG * body_weight_kg
-    days = np.asarray(dose_days, dtype=np.float64)
-    order = np.argsort(days, kind="stable")
-    doses = days[order].tolist()
-    D = (np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), days.shape)[order] * 1e6).tolist()   # mg -> ng
+    doses = np.asarray(dose_days, dtype=np.float64)
+    D = (np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), doses.shape) * 1e6).tolist()   # mg -> ng
+    doses = doses.tolist()
     j = 0
     C = A = 0.0
     started = False

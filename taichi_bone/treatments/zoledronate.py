@@ -42,11 +42,9 @@ EC50_MG = 1.0
 
 def _since(dose_days, dose_mg, grid_day):
     # the time since each dose (doses, G), whether it was given, and each dose's amount (doses, 1)
-    g = np.asarray(grid_day, dtype=np.float64)
     days = np.asarray(dose_days, dtype=np.float64)
-    order = np.argsort(days, kind="stable")
-    D = np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), days.shape)[order][:, None]
-    tau = g[None, :] - days[order][:, None]
+    D = np.broadcast_to(np.asarray(dose_mg, dtype=np.float64), days.shape)[:, None]
+    tau = np.asarray(grid_day, dtype=np.float64)[None, :] - days[:, None]
     return tau, tau >= -1e-9, D
 
 
