@@ -213,14 +213,16 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
         return {k: v for k, v in values.items() if k in known or k not in derived}
 
     written = []   # (time, series) of each snapshot written: a fresh run's summary, without reading the file back
-    fbm_ends = []  # member 0's fbm at the first and the last snapshot written: the treatment figure's map
+    last_fbm = []  # member 0's fbm at the last snapshot written: the treatment figure's map of the change
+    keep_fbm = dumper is not None and bool(scenario.treatments)
 
     def on_snapshot(snap):
         if writer.n_written and to_ticks(snap.time_day) <= to_ticks(writer.last_time_day):   # in the file (resumed)
             return
         writer.append(snap.time_day, declared(snap.fields, writer.fields), declared(snap.series, writer.series))
         written.append((snap.time_day, snap.series))
-        fbm_ends[1:] = [np.array(snap.fields["fbm"][0], dtype=np.float64)]
+        if keep_fbm:
+            last_fbm[:] = [np.array(snap.fields["fbm"][0], dtype=np.float64)]
         if dumper is not None:
             dumper(snap)
 
@@ -234,9 +236,10 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
             bar.close()
     wall = time.perf_counter() - t0
     run = f"{sim.labels[0]}, preset {members[0].preset}"
+    if not resume:      # every series of the snapshots written: the summary's and the whole-run figures'
+        times, stacked = _written_series(written, writer.series)
     if dumper is not None:      # the whole-run figures of member 0, drawn in a picture process from these snapshots
-        t_day, stacked = _written_series(written, writer.series)
-        series = {n: v[0] for n, v in stacked.items()}
+        t_day, series = times, {n: v[0] for n, v in stacked.items()}
         if sim.mineral_content is not None:
             dumper.figure("bmd", t_day=t_day, series=series, path=dump_dir / "bmd.png",
                           caption=f"{scenario.name}: section vBMD, aBMD and bone area, and bone area by cortical "
@@ -246,7 +249,7 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
             from .maps import as_grid
             dumper.figure("treatment", t_day=t_day, series=series, path=dump_dir / "treatment.png",
                           caption=plots.treatment_caption(f"{scenario.name} ({run})", series),
-                          section=section, fbm_change=as_grid(section, fbm_ends[-1] - fbm_ends[0]),
+                          section=section, fbm_change=as_grid(section, last_fbm[0] - sim.initial_fbm()),
                           pk=(sim.course.grid_day, sim.course.serum_ng_per_mL))
     gif = dumper.finish() if dumper is not None else None
     if dumps and resume:   # every picture from the whole file: limits over the whole run, none from a partial set
@@ -261,7 +264,7 @@ def _simulate(sim, members, scenario, section, out: Path, nc_path: Path, start_d
     if resume:   # the summary covers the whole file, of which this run wrote its own part
         times, series = _summary_series(results.open_result(nc_path))
     else:
-        times, series = _written_series(written, [n for n in _SUMMARY_SERIES if n in writer.series])
+        series = {n: stacked[n] for n in _SUMMARY_SERIES if n in stacked}
     return _write_summary(out, sim, scenario, times, series, section, rec, wall, gif,
                           resumed_from_day=start_day if resume else None)
 

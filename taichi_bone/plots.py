@@ -465,11 +465,14 @@ def treatment_series_from_result(result_path, member: int = 0) -> tuple[np.ndarr
         BadInput: the file holds no drug (an untreated run).
     """
     from .results import open_result
+    return _treatment_series(open_result(result_path), member)
 
-    res = open_result(result_path)
+
+def _treatment_series(res, member: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    # treatment_series_from_result of an open Result
     drugs = serum_series_names(res.series_names)
     if not drugs:
-        raise BadInput(f"{result_path} holds no drug's serum concentration; it is not a treated run "
+        raise BadInput(f"{res.path} holds no drug's serum concentration; it is not a treated run "
                        "(give [[scenario.treatments]], docs/treatments.md)")
     names = drugs + [n for n, _ in TREATMENT_RESPONSE if n in res.series_names]
     return res.times.copy(), {n: res.series(n, member) for n in names}
@@ -533,7 +536,7 @@ def treatment_from_result(result_path, path, what: str, member: int = 0) -> Path
         scen = Scenario.from_dict(dict(res.attrs["scenario_json"]))
         c = course(scen.treatments, scen.duration_days)
         pk = (c.grid_day, c.serum_ng_per_mL)
-    return treatment(*treatment_series_from_result(result_path, member), path, section=res.section(),
+    return treatment(*_treatment_series(res, member), path, section=res.section(),
                      fbm_change=last - first, pk=pk, caption=treatment_caption(what, res.series_names))
 
 

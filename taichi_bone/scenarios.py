@@ -88,8 +88,9 @@ def _check_schedule(name: str, pieces, numeric_ok=True, symbols=()) -> tuple:
 def value_at(schedule: tuple, t_day: float):
     """The value of a piecewise-constant schedule at time ``t_day`` (right-continuous)."""
     v = schedule[0][1]
+    now = to_ticks(t_day)
     for t, val in schedule:
-        if to_ticks(t) <= to_ticks(t_day):     # at the resolution of the simulation's event times
+        if to_ticks(t) <= now:                 # at the resolution of the simulation's event times
             v = val
         else:
             break

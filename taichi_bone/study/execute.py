@@ -75,8 +75,8 @@ def make_chunks(study, runs, K: int, runtime: tuple) -> list[Chunk]:
         groups.setdefault((r.scan, r.scenario, r.params.numerics, settings), []).append(r)
     chunks = []
     fields = set(study.fields)
-    for (si, ci, _num, _settings), members in groups.items():
-        history = members[0].history if members[0].history is not None else study.scenarios[ci]
+    for (si, _ci, _num, _settings), members in groups.items():
+        history = members[0].history
         size = 1 if history.apposition_gain > 0 else K     # a modulated periosteum moves for one member
         for i in range(0, len(members), size):
             part = members[i:i + size]

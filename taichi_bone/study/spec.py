@@ -95,7 +95,7 @@ class Run:
     row: int
     values: dict
     params: ModelParams
-    history: Scenario | None = None
+    history: Scenario
 
 
 @dataclass(frozen=True)
