@@ -331,3 +331,11 @@ def test_text_attributes_are_ascii(tmp_path):
         assert all(isinstance(ds.getncattr(a), str) and ds.getncattr(a).isascii()
                    for a in ds.ncattrs() if isinstance(ds.getncattr(a), str))
     assert results.ascii_text("é") == "\\xe9"
+
+
+def test_the_reader_gives_the_stored_times_exactly(tmp_path):
+    # xarray's dates resolve to 1 µs only: read back through them, 243.333333333 days came back 2.3e-12 off
+    times = [0.0, 243.333333333, 486.666666666, 1.000000001e3]
+    write_run(tmp_path / "r.nc", disk_section(), times)
+    r = results.open_result(tmp_path / "r.nc")
+    assert r.times.tolist() == times and r.last_state().time_day == times[-1]

@@ -25,8 +25,9 @@ def time_days(ds) -> np.ndarray:
     return t.astype(np.float64)
 
 
-def open_dataset(path):
-    """A result file's complete snapshots as a lazy ``xarray.Dataset``, decoded as ``xarray.open_dataset`` does.
+def open_dataset(path, decode_times: bool = True):
+    """A result file's complete snapshots as a lazy ``xarray.Dataset``, decoded as ``xarray.open_dataset`` does
+    (with ``decode_times=False`` the times stay the stored days, exactly: dates resolve to 1 µs only).
 
     Two things xarray cannot do alone: a record a crash left in flight (its time still netCDF's fill, which xarray
     cannot decode as a date) is left out, and a file of the earlier layout (``time_day``, ``y_mm``, ``z_mm``,
@@ -51,7 +52,7 @@ def open_dataset(path):
             ["time_day", "y_mm", "z_mm"]).transpose("time", "member", ...)
     with reading(path):
         n = _n_complete(raw["time"].values.astype(np.float64))
-    return xr.decode_cf(raw.isel(time=slice(0, n)))
+    return xr.decode_cf(raw.isel(time=slice(0, n)), decode_times=decode_times)
 
 
 class LastState(NamedTuple):
@@ -89,7 +90,7 @@ class Result:
 
     def __init__(self, path):
         self.path = Path(path)
-        with self.dataset() as ds:
+        with self.dataset(decode_times=False) as ds:
             self.layout = int(ds.attrs.get("taichi_bone_layout", 1))
             self.y_mm, self.z_mm = ds["y"].values, ds["z"].values
             self.mask = ds["mask"].values.astype(bool)
@@ -102,9 +103,10 @@ class Result:
             self._read_changing(ds)
 
     @contextlib.contextmanager
-    def dataset(self):
-        """The file's :func:`open_dataset`, closed after the block; a failed read is a :class:`DamagedResult`."""
-        ds = open_dataset(self.path)
+    def dataset(self, decode_times: bool = True):
+        """The file's :func:`open_dataset`, closed after the block; a failed read is a :class:`DamagedResult`.
+        The reads of this class keep the stored times (``decode_times=False``)."""
+        ds = open_dataset(self.path, decode_times)
         try:
             with reading(self.path):
                 yield ds
@@ -119,7 +121,7 @@ class Result:
 
     def refresh(self) -> int:
         """Re-read the snapshot count (a run may still be writing); returns the number of snapshots."""
-        with self.dataset() as ds:
+        with self.dataset(decode_times=False) as ds:
             self._read_changing(ds)
         return self.n_times
 
@@ -141,7 +143,7 @@ class Result:
         self._check(name, self.field_names)
         if isinstance(time_index, (int, np.integer)):
             range(self.n_times)[time_index]   # IndexError past the complete snapshots
-        with self.dataset() as ds:
+        with self.dataset(decode_times=False) as ds:
             v = ds[name].isel(time=slice(None) if time_index is None else time_index,
                               member=slice(None) if member is None else member)
             return v.transpose(*[d for d in ("member", "time", "y", "z") if d in v.dims]).values.astype(np.float64)
@@ -149,7 +151,7 @@ class Result:
     def series(self, name: str, member: int | None = None) -> np.ndarray:
         """A snapshot series: ``(K, nt)``, or ``(nt,)`` for one member."""
         self._check(name, self.series_names)
-        with self.dataset() as ds:
+        with self.dataset(decode_times=False) as ds:
             a = ds[name].transpose("member", "time").values.astype(np.float64)
         return a if member is None else a[member]
 
@@ -158,7 +160,7 @@ class Result:
         if self._with_data is None:    # every name in one read
             self._with_data = set()
             if self.n_times:
-                with self.dataset() as ds:
+                with self.dataset(decode_times=False) as ds:
                     first = ds[self.field_names + self.series_names].isel(time=0)
                     self._with_data = {n for n in first.data_vars if np.isfinite(first[n].values).any()}
         return name in self._with_data
@@ -177,7 +179,7 @@ class Result:
         if self.n_times == 0:
             raise BadInput(f"{self.path.name} holds no complete snapshot; start the run afresh")
         fields = {}
-        with self.dataset() as ds:
+        with self.dataset(decode_times=False) as ds:
             last = ds[self.field_names].isel(time=self.n_times - 1).transpose("member", "y", "z")
             for name in self.field_names:
                 g = last[name].values.astype(np.float64)
