@@ -377,17 +377,16 @@ def _ros4_numpy(y, mu, rows, span, h0, rtol, rate=None):
     h = np.minimum(np.asarray(h0, dtype=np.float64), span)
     steps = np.zeros((n, 2), dtype=np.int64)
     flags = np.zeros(n, dtype=np.int32)
-    rows_t, ft = rows, None
+    # under a ramp: the rows at the RVEs' current times, and f_t there
+    rows_t, ft = (rows, None) if rate is None else (rows.copy(), np.zeros_like(y))
 
     def at_time(ids):         # f, J (and f_t under a ramp) at the RVEs' current times
-        r = rows[ids] if rate is None else _at_sink(rows[ids], rate[ids] * t[ids])
-        rows_t[ids] = r
-        f = C.rhs_clipped(y[ids], mu[ids], r)
-        if rate is not None:
+        if rate is None:
+            r = rows[ids]
+        else:
+            r = rows_t[ids] = _at_sink(rows[ids], rate[ids] * t[ids])
             ft[ids] = C.rhs_sink_derivative(y[ids], mu[ids], r) * rate[ids][:, None]
-        return f, C.jacobian(y[ids], mu[ids], r)
-    if rate is not None:
-        rows_t, ft = rows.copy(), np.zeros_like(y)
+        return C.rhs_clipped(y[ids], mu[ids], r), C.jacobian(y[ids], mu[ids], r)
     fy, J = at_time(np.arange(n))
     active = span - t > 1e-12 * span
     while np.any(active):

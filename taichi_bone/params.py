@@ -196,10 +196,12 @@ class DrugParams(_Checked):
 
     denosumab_accessibility: float = param(DENOSUMAB_ACCESSIBILITY_FITTED, "-", "χ_den",
                                            "[F] taichi-bone calibrate denosumab (+3 % in 3 years; micro); "
-                                           "consistent: 0.012 [X] Martínez-Reina & Pivonka 2019", **NONNEG)
+                                           f"consistent: {DENOSUMAB_ACCESSIBILITY_PUBLISHED:g} [X] Martínez-Reina "
+                                           "& Pivonka 2019", **NONNEG)
     zoledronate_max_effect: float = param(ZOLEDRONATE_MAX_EFFECT_FITTED["paper"], "-", "E_max",
                                           "[F] taichi-bone calibrate zoledronate (+3 % in 3 years; micro); "
-                                          "consistent: 2.898 [F]", **NONNEG)
+                                          f"consistent: {ZOLEDRONATE_MAX_EFFECT_FITTED['consistent']:g} [F]",
+                                          **NONNEG)
 
 
 @dataclass(frozen=True)

@@ -166,12 +166,10 @@ def _n_complete(t: np.ndarray) -> int:
 
 
 class _Layout(NamedTuple):
-    """Where a file keeps its time and coordinates, and the order of a snapshot variable's first two axes."""
+    """Where a file keeps its time, and the order of a snapshot variable's first two axes."""
 
     version: int
     time: str
-    y: str
-    z: str
     member_first: bool
 
     def at(self, t, m) -> tuple:
@@ -181,8 +179,8 @@ class _Layout(NamedTuple):
 
 def _layout(ds) -> _Layout:
     if "taichi_bone_layout" in ds.ncattrs():
-        return _Layout(int(ds.taichi_bone_layout), "time", "y", "z", False)
-    return _Layout(1, "time_day", "y_mm", "z_mm", True)
+        return _Layout(int(ds.taichi_bone_layout), "time", False)
+    return _Layout(1, "time_day", True)
 
 
 def _section_from(ds) -> Section:
